@@ -1,0 +1,1 @@
+//! bin-cloud (work in progress).

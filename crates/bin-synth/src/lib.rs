@@ -1,0 +1,1 @@
+//! bin-synth (work in progress).

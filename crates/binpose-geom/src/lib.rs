@@ -1,0 +1,1 @@
+//! binpose-geom (work in progress).

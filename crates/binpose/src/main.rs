@@ -1,0 +1,2 @@
+//! binpose command-line tool.
+fn main() {}

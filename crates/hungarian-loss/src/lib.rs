@@ -1,0 +1,1 @@
+//! hungarian-loss (work in progress).

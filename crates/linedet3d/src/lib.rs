@@ -1,0 +1,1 @@
+//! linedet3d (work in progress).

@@ -1,0 +1,1 @@
+//! pose-metrics (work in progress).
