@@ -1,1 +1,19 @@
-//! bin-cloud (work in progress).
+//! Structured point clouds of bin scans and the published bin dataset.
+//!
+//! * [`StructuredCloud`]: an H x W grid of camera-frame points in millimetres (x right, y down,
+//!   z forward), missing points exactly `[0, 0, 0]`.
+//! * [`exr`]: OpenEXR read/write with explicit channel mapping (`B,G,R` -> X,Y,Z as OpenCV
+//!   writes them, or `X,Y,Z`).
+//! * [`dataset`]: `dataset.json` in both published layouts, line annotations, bin models, the
+//!   bin-height fallback, canonicalised ground truth and a scene-level splitter.
+//!
+//! The crate knows nothing of the network; see `docs/bin-cloud.md` for the formats.
+
+pub mod cloud;
+pub mod dataset;
+pub mod error;
+pub mod exr;
+
+pub use cloud::{is_valid_point, CloudStats, StructuredCloud, MAX_CLOUD_POINTS, MAX_CLOUD_SIDE};
+pub use error::CloudError;
+pub use exr::{read_exr, write_exr, ChannelLayout, ExrCompression, ExrWriteOptions, LoadedCloud};

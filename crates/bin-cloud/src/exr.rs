@@ -1,0 +1,323 @@
+//! OpenEXR read and write of structured clouds.
+//!
+//! A scan is one EXR layer of three channels holding X, Y, Z in millimetres. Channels are
+//! mapped by name, never by the file's (alphabetical) order:
+//!
+//! | file channels | meaning |
+//! |---|---|
+//! | `X`, `Y`, `Z` | X, Y, Z |
+//! | `B`, `G`, `R` | B -> X, G -> Y, R -> Z (what OpenCV writes for an `[X, Y, Z]` array, and what the published dataset holds) |
+//!
+//! Any other channel set is an error listing the channels found. Samples may be `f16` or
+//! `f32`, with any compression the `exr` crate decodes. Non-finite points become `[0, 0, 0]`
+//! and are counted in [`LoadedCloud::non_finite_points`].
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+
+use ::exr::image::read::read;
+use ::exr::image::{AnyChannel, AnyChannels, Blocks, Encoding, FlatSamples, Image, Layer};
+use ::exr::math::Vec2;
+use ::exr::meta::attribute::LineOrder;
+use ::exr::meta::header::LayerAttributes;
+use ::exr::meta::MetaData;
+use ::exr::prelude::{f16, ReadChannels, ReadLayers, SmallVec, WritableImage};
+
+use crate::cloud::{check_grid_size, StructuredCloud};
+use crate::error::CloudError;
+
+/// Which channel names hold X, Y, Z.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum ChannelLayout {
+    /// Channels `B`, `G`, `R` hold X, Y, Z (OpenCV's layout, the published dataset's).
+    #[default]
+    Bgr,
+    /// Channels `X`, `Y`, `Z`.
+    Xyz,
+}
+
+impl ChannelLayout {
+    /// Channel names holding X, Y, Z, in that order.
+    pub fn names(self) -> [&'static str; 3] {
+        match self {
+            ChannelLayout::Bgr => ["B", "G", "R"],
+            ChannelLayout::Xyz => ["X", "Y", "Z"],
+        }
+    }
+}
+
+/// Sample type of the written channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum SampleType {
+    /// 32-bit float (what the dataset uses).
+    #[default]
+    F32,
+    /// 16-bit half float (lossy for mm coordinates: about 3 significant digits).
+    F16,
+}
+
+/// Compression of written files. All are lossless except `Pxr24` (f32 rounded to 24 bits) and
+/// `B44`/`B44a` (lossy for f16; f32 channels are stored uncompressed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum ExrCompression {
+    /// No compression.
+    None,
+    /// Run-length encoding.
+    Rle,
+    /// zlib, one scan line per block.
+    Zip1,
+    /// zlib, 16 scan lines per block (OpenCV's default `ZIP_COMPRESSION`).
+    #[default]
+    Zip16,
+    /// Wavelet + Huffman.
+    Piz,
+    /// f32 rounded to 24 bits, then zlib (lossy for f32).
+    Pxr24,
+    /// 4x4 block compression for f16 (lossy).
+    B44,
+    /// B44 with flat-area optimisation (lossy).
+    B44a,
+}
+
+impl ExrCompression {
+    fn to_exr(self) -> ::exr::compression::Compression {
+        use ::exr::compression::Compression as C;
+        match self {
+            ExrCompression::None => C::Uncompressed,
+            ExrCompression::Rle => C::RLE,
+            ExrCompression::Zip1 => C::ZIP1,
+            ExrCompression::Zip16 => C::ZIP16,
+            ExrCompression::Piz => C::PIZ,
+            ExrCompression::Pxr24 => C::PXR24,
+            ExrCompression::B44 => C::B44,
+            ExrCompression::B44a => C::B44A,
+        }
+    }
+}
+
+/// Options of [`write_exr`]. The default (B,G,R channels, f32, ZIP16, scan lines) matches what
+/// OpenCV's `imwrite` produces for a float32 3-channel image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub struct ExrWriteOptions {
+    /// Channel names to write.
+    pub channels: ChannelLayout,
+    /// Sample type to write.
+    pub sample: SampleType,
+    /// Compression to write.
+    pub compression: ExrCompression,
+}
+
+/// A cloud read from a file, with what was found on the way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadedCloud {
+    /// The cloud; non-finite points already replaced by `[0, 0, 0]`.
+    pub cloud: StructuredCloud,
+    /// How many points had a NaN or infinite coordinate in the file.
+    pub non_finite_points: usize,
+    /// Which channel names the file used.
+    pub channels: ChannelLayout,
+    /// Sample type of the file's channels (`F16` if any channel was half float).
+    pub sample: SampleType,
+}
+
+fn channel_names(meta: &MetaData) -> Vec<String> {
+    let mut names = Vec::new();
+    for header in meta.headers.iter() {
+        let prefix = header
+            .own_attributes
+            .layer_name
+            .as_ref()
+            .map(|n| format!("{n}."))
+            .unwrap_or_default();
+        for ch in header.channels.list.iter() {
+            names.push(format!("{prefix}{}", ch.name));
+        }
+    }
+    names
+}
+
+/// Which layout a layer's channel set is, if any.
+fn layout_of(header: &::exr::meta::header::Header) -> Option<ChannelLayout> {
+    if header.channels.list.len() != 3 || header.deep {
+        return None;
+    }
+    let mut names: Vec<String> = header
+        .channels
+        .list
+        .iter()
+        .map(|c| c.name.to_string())
+        .collect();
+    names.sort();
+    [ChannelLayout::Bgr, ChannelLayout::Xyz]
+        .into_iter()
+        .find(|layout| {
+            let mut want: Vec<&str> = layout.names().to_vec();
+            want.sort_unstable();
+            names.iter().map(String::as_str).eq(want)
+        })
+}
+
+/// Reads a structured cloud from an OpenEXR file (see the module doc for the channel mapping).
+///
+/// The header is read and checked first (one usable layer, size within
+/// [`crate::MAX_CLOUD_POINTS`]) so that a corrupt header never drives an allocation.
+pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
+    let meta = match catch_unwind(|| MetaData::read_from_file(path, false)) {
+        Ok(Ok(meta)) => meta,
+        Ok(Err(::exr::error::Error::Io(e))) => return Err(CloudError::io(path, e)),
+        Ok(Err(e)) => return Err(CloudError::format(path, format!("not a readable EXR: {e}"))),
+        Err(_) => return Err(CloudError::format(path, "EXR decoder failed on this file")),
+    };
+    let layer_index = meta
+        .headers
+        .iter()
+        .position(|h| layout_of(h).is_some())
+        .ok_or_else(|| CloudError::Channels {
+            path: path.to_path_buf(),
+            found: channel_names(&meta),
+        })?;
+    let header = meta
+        .headers
+        .get(layer_index)
+        .ok_or_else(|| CloudError::format(path, "layer vanished"))?;
+    let layout = layout_of(header).unwrap_or_default();
+    let (width, height) = (header.layer_size.x(), header.layer_size.y());
+    let n = check_grid_size(width, height, &path.display().to_string())?;
+    for ch in header.channels.list.iter() {
+        if ch.sampling != Vec2(1, 1) {
+            return Err(CloudError::format(
+                path,
+                format!(
+                    "channel {} is subsampled, which a point cloud cannot be",
+                    ch.name
+                ),
+            ));
+        }
+        if ch.sample_type == ::exr::meta::attribute::SampleType::U32 {
+            return Err(CloudError::format(
+                path,
+                format!("channel {} holds u32 samples; expected f32 or f16", ch.name),
+            ));
+        }
+    }
+
+    let image = match catch_unwind(AssertUnwindSafe(|| {
+        read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .all_layers()
+            .all_attributes()
+            .from_file(path)
+    })) {
+        Ok(Ok(image)) => image,
+        Ok(Err(::exr::error::Error::Io(e))) => return Err(CloudError::io(path, e)),
+        Ok(Err(e)) => return Err(CloudError::format(path, format!("reading EXR pixels: {e}"))),
+        Err(_) => return Err(CloudError::format(path, "EXR decoder failed on this file")),
+    };
+    let layer = image
+        .layer_data
+        .get(layer_index)
+        .ok_or_else(|| CloudError::format(path, "EXR layer missing in pixel data"))?;
+
+    let mut points = vec![[0.0f32; 3]; n];
+    let mut sample = SampleType::F32;
+    for (axis, name) in layout.names().iter().enumerate() {
+        let channel = layer
+            .channel_data
+            .list
+            .iter()
+            .find(|c| c.name.to_string() == *name)
+            .ok_or_else(|| CloudError::Channels {
+                path: path.to_path_buf(),
+                found: channel_names(&meta),
+            })?;
+        let len = channel.sample_data.len();
+        if len != n {
+            return Err(CloudError::format(
+                path,
+                format!("channel {name} has {len} samples, expected {n}"),
+            ));
+        }
+        match &channel.sample_data {
+            FlatSamples::F32(v) => {
+                for (p, &s) in points.iter_mut().zip(v) {
+                    p[axis] = s;
+                }
+            }
+            FlatSamples::F16(v) => {
+                sample = SampleType::F16;
+                for (p, s) in points.iter_mut().zip(v) {
+                    p[axis] = s.to_f32();
+                }
+            }
+            FlatSamples::U32(_) => {
+                return Err(CloudError::format(
+                    path,
+                    format!("channel {name} holds u32 samples; expected f32 or f16"),
+                ))
+            }
+        }
+    }
+    let mut cloud = StructuredCloud::new(width, height, points)?;
+    let non_finite_points = cloud.sanitize_non_finite();
+    Ok(LoadedCloud {
+        cloud,
+        non_finite_points,
+        channels: layout,
+        sample,
+    })
+}
+
+/// Writes a cloud as a single-layer, scan-line OpenEXR file.
+///
+/// Deterministic: the same cloud and options always give byte-identical files (no time stamps,
+/// blocks written in increasing line order).
+pub fn write_exr(
+    path: &Path,
+    cloud: &StructuredCloud,
+    opts: &ExrWriteOptions,
+) -> Result<(), CloudError> {
+    if cloud.is_empty() {
+        return Err(CloudError::InvalidArgument(format!(
+            "{}: cannot write an EXR of an empty ({} x {}) cloud",
+            path.display(),
+            cloud.width(),
+            cloud.height()
+        )));
+    }
+    let pts = cloud.points();
+    let channel = |name: &str, axis: usize| {
+        let samples = match opts.sample {
+            SampleType::F32 => FlatSamples::F32(pts.iter().map(|p| p[axis]).collect()),
+            SampleType::F16 => {
+                FlatSamples::F16(pts.iter().map(|p| f16::from_f32(p[axis])).collect())
+            }
+        };
+        AnyChannel::new(name, samples)
+    };
+    let names = opts.channels.names();
+    let list: SmallVec<[AnyChannel<FlatSamples>; 4]> = names
+        .iter()
+        .enumerate()
+        .map(|(axis, name)| channel(name, axis))
+        .collect();
+    let encoding = Encoding {
+        compression: opts.compression.to_exr(),
+        blocks: Blocks::ScanLines,
+        line_order: LineOrder::Increasing,
+    };
+    let layer = Layer::new(
+        (cloud.width(), cloud.height()),
+        LayerAttributes::default(),
+        encoding,
+        AnyChannels::sort(list),
+    );
+    let image = Image::from_layer(layer);
+    match catch_unwind(AssertUnwindSafe(|| image.write().to_file(path))) {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(::exr::error::Error::Io(e))) => Err(CloudError::io(path, e)),
+        Ok(Err(e)) => Err(CloudError::format(path, format!("writing EXR: {e}"))),
+        Err(_) => Err(CloudError::format(path, "EXR encoder failed")),
+    }
+}

@@ -1,0 +1,159 @@
+//! EXR write/read round trips, determinism and hostile headers.
+
+#![allow(clippy::unwrap_used)]
+
+use bin_cloud::exr::SampleType;
+use bin_cloud::StructuredCloud;
+use bin_cloud::{read_exr, write_exr, ChannelLayout, CloudError, ExrCompression, ExrWriteOptions};
+
+fn sample_cloud(width: usize, height: usize) -> StructuredCloud {
+    let mut pts = Vec::with_capacity(width * height);
+    for r in 0..height {
+        for c in 0..width {
+            if (r + c) % 7 == 0 {
+                pts.push([0.0; 3]);
+            } else {
+                pts.push([
+                    c as f32 * 1.25 - 40.0,
+                    r as f32 * -0.75 + 3.5,
+                    600.0 + (r * c) as f32 * 0.125,
+                ]);
+            }
+        }
+    }
+    StructuredCloud::new(width, height, pts).unwrap()
+}
+
+#[test]
+fn lossless_round_trips_for_every_lossless_compression_and_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = sample_cloud(37, 21);
+    for compression in [
+        ExrCompression::None,
+        ExrCompression::Rle,
+        ExrCompression::Zip1,
+        ExrCompression::Zip16,
+        ExrCompression::Piz,
+    ] {
+        for channels in [ChannelLayout::Bgr, ChannelLayout::Xyz] {
+            let path = dir.path().join(format!("{compression:?}_{channels:?}.exr"));
+            let opts = ExrWriteOptions {
+                channels,
+                sample: SampleType::F32,
+                compression,
+            };
+            write_exr(&path, &cloud, &opts).unwrap();
+            let loaded = read_exr(&path).unwrap();
+            assert_eq!(loaded.cloud, cloud, "{compression:?} {channels:?}");
+            assert_eq!(loaded.channels, channels);
+            assert_eq!(loaded.non_finite_points, 0);
+            assert_eq!(loaded.sample, SampleType::F32);
+        }
+    }
+}
+
+#[test]
+fn half_float_round_trip_is_within_f16_precision() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = sample_cloud(16, 9);
+    let path = dir.path().join("half.exr");
+    let opts = ExrWriteOptions {
+        sample: SampleType::F16,
+        ..Default::default()
+    };
+    write_exr(&path, &cloud, &opts).unwrap();
+    let loaded = read_exr(&path).unwrap();
+    assert_eq!(loaded.sample, SampleType::F16);
+    for (a, b) in loaded.cloud.points().iter().zip(cloud.points()) {
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() <= b[k].abs() * 1e-3, "{a:?} vs {b:?}");
+        }
+    }
+    // Zeros stay exactly zero.
+    assert_eq!(loaded.cloud.valid_count(), cloud.valid_count());
+}
+
+#[test]
+fn writing_is_deterministic() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = sample_cloud(300, 70);
+    let a = dir.path().join("a.exr");
+    let b = dir.path().join("b.exr");
+    write_exr(&a, &cloud, &ExrWriteOptions::default()).unwrap();
+    write_exr(&b, &cloud, &ExrWriteOptions::default()).unwrap();
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}
+
+#[test]
+fn non_finite_points_are_zeroed_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cloud = sample_cloud(5, 4);
+    cloud.points_mut()[3] = [f32::NAN, 1.0, 2.0];
+    cloud.points_mut()[7] = [1.0, f32::INFINITY, 2.0];
+    let path = dir.path().join("nan.exr");
+    write_exr(&path, &cloud, &ExrWriteOptions::default()).unwrap();
+    let loaded = read_exr(&path).unwrap();
+    assert_eq!(loaded.non_finite_points, 2);
+    assert_eq!(loaded.cloud.points()[3], [0.0; 3]);
+    assert_eq!(loaded.cloud.points()[7], [0.0; 3]);
+    assert_eq!(loaded.cloud.points()[8], cloud.points()[8]);
+}
+
+#[test]
+fn other_channel_sets_are_refused_with_their_names() {
+    use exr::prelude::*;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("rgba.exr");
+    let img = Image::from_channels(
+        (4, 3),
+        SpecificChannels::rgba(|_pos: Vec2<usize>| (0.5f32, 0.5f32, 0.5f32, 1.0f32)),
+    );
+    img.write().to_file(&path).unwrap();
+    let err = read_exr(&path).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, CloudError::Channels { .. }), "{msg}");
+    assert!(
+        msg.contains("A, B, G, R") && msg.contains("rgba.exr"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn missing_and_garbage_files_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.exr");
+    assert!(matches!(read_exr(&missing), Err(CloudError::Io { .. })));
+    let garbage = dir.path().join("garbage.exr");
+    std::fs::write(&garbage, b"definitely not an exr file").unwrap();
+    let msg = read_exr(&garbage).unwrap_err().to_string();
+    assert!(msg.contains("garbage.exr"), "{msg}");
+}
+
+/// Patches the `dataWindow` attribute of a written file to claim a huge image: the reader must
+/// refuse before allocating.
+#[test]
+fn absurd_header_size_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("huge.exr");
+    write_exr(&path, &sample_cloud(4, 4), &ExrWriteOptions::default()).unwrap();
+    let mut bytes = std::fs::read(&path).unwrap();
+    let key = b"dataWindow\0box2i\0";
+    let at = bytes.windows(key.len()).position(|w| w == key).unwrap() + key.len() + 4;
+    let huge: i32 = 999_999;
+    bytes[at + 8..at + 12].copy_from_slice(&huge.to_le_bytes());
+    bytes[at + 12..at + 16].copy_from_slice(&huge.to_le_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    let err = read_exr(&path).unwrap_err();
+    assert!(err.to_string().contains("huge.exr"), "{err}");
+}
+
+#[test]
+fn empty_cloud_cannot_be_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = write_exr(
+        &dir.path().join("e.exr"),
+        &StructuredCloud::zeros(0, 0),
+        &ExrWriteOptions::default(),
+    );
+    assert!(matches!(err, Err(CloudError::InvalidArgument(_))));
+}
