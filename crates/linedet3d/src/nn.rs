@@ -1,0 +1,301 @@
+//! Small building blocks written with differentiable candle ops: linear layers, layer norm,
+//! seeded dropout and the heads' MLP.
+//!
+//! candle's fused `LayerNorm` has no backward pass and its CPU random generator cannot be
+//! seeded, so both are composed here from ops that backpropagate and from a seeded ChaCha
+//! generator (training is reproducible from the seed).
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Module, Tensor, D};
+use candle_nn::VarBuilder;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::{LinedetError, Result};
+
+/// Applies `x W^T + b` over the last axis of `x` (`[..., in]` -> `[..., out]`), as
+/// `torch.nn.functional.linear`; `weight` is `[out, in]`, `bias` `[out]`.
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let in_dim = *dims
+        .last()
+        .ok_or_else(|| LinedetError::Input("linear on a scalar".into()))?;
+    let rows = x.elem_count() / in_dim.max(1);
+    let out_dim = weight.dim(0)?;
+    let y = x.reshape((rows, in_dim))?.matmul(&weight.t()?)?;
+    let y = match bias {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    let mut out_dims = dims;
+    if let Some(last) = out_dims.last_mut() {
+        *last = out_dim;
+    }
+    Ok(y.reshape(out_dims)?)
+}
+
+/// A fully connected layer (`torch.nn.Linear`): keys `weight` `[out, in]` and `bias` `[out]`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    /// Creates the layer under `vb` (keys `weight`, `bias`), PyTorch's default init.
+    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let l = candle_nn::linear(in_dim, out_dim, vb)?;
+        let bias = l
+            .bias()
+            .cloned()
+            .ok_or_else(|| LinedetError::Config("linear layer without bias".into()))?;
+        Ok(Self {
+            weight: l.weight().clone(),
+            bias,
+        })
+    }
+
+    /// `[..., in]` -> `[..., out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        linear(x, &self.weight, Some(&self.bias))
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        Linear::forward(self, x).map_err(|e| candle_core::Error::Msg(e.to_string()))
+    }
+}
+
+/// Layer normalisation over the last axis (`torch.nn.LayerNorm`, eps 1e-5), composed of
+/// mean / variance / affine ops so that input, weight and bias all get gradients.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+/// The epsilon of `torch.nn.LayerNorm`'s default.
+pub const LAYER_NORM_EPS: f64 = 1e-5;
+
+impl LayerNorm {
+    /// Creates the layer under `vb` (keys `weight` initialised to 1, `bias` to 0, `[dim]`).
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
+        let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            eps: LAYER_NORM_EPS,
+        })
+    }
+
+    /// Normalises `[..., dim]` over its last axis.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        Ok(normed
+            .broadcast_mul(&self.weight)?
+            .broadcast_add(&self.bias)?)
+    }
+}
+
+/// A seeded random generator shared by every dropout layer of one model, so that a training
+/// run is reproducible from its seed.
+#[derive(Debug, Clone)]
+pub struct DropoutRng(Arc<Mutex<ChaCha8Rng>>);
+
+impl DropoutRng {
+    /// A generator seeded with `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self(Arc::new(Mutex::new(ChaCha8Rng::seed_from_u64(seed))))
+    }
+
+    /// Restarts the generator from `seed` (shared by all layers holding this generator).
+    pub fn reseed(&self, seed: u64) -> Result<()> {
+        let mut rng = self
+            .0
+            .lock()
+            .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
+        *rng = ChaCha8Rng::seed_from_u64(seed);
+        Ok(())
+    }
+
+    /// A mask of `x`'s shape holding 0 with probability `p` and `1 / (1 - p)` otherwise.
+    fn mask_like(&self, x: &Tensor, p: f32) -> Result<Tensor> {
+        let n = x.elem_count();
+        let keep = 1.0 / (1.0 - p);
+        let mut rng = self
+            .0
+            .lock()
+            .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
+        let values: Vec<f32> = (0..n)
+            .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+            .collect();
+        Ok(Tensor::from_vec(values, x.shape(), x.device())?.to_dtype(x.dtype())?)
+    }
+}
+
+impl Default for DropoutRng {
+    fn default() -> Self {
+        Self::new(0)
+    }
+}
+
+/// Inverted dropout (`torch.nn.Dropout`): active only when `train` is true.
+#[derive(Debug, Clone)]
+pub struct Dropout {
+    p: f32,
+    rng: DropoutRng,
+}
+
+impl Dropout {
+    /// Dropout with probability `p` drawing from `rng`.
+    pub fn new(p: f64, rng: &DropoutRng) -> Self {
+        Self {
+            p: p as f32,
+            rng: rng.clone(),
+        }
+    }
+
+    /// Identity in evaluation; zeroes elements with probability `p` and scales the rest by
+    /// `1 / (1 - p)` in training.
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if !train || self.p <= 0.0 {
+            return Ok(x.clone());
+        }
+        let mask = self.rng.mask_like(x, self.p)?;
+        Ok(x.mul(&mask)?)
+    }
+}
+
+/// The heads' multi-layer perceptron (the reference's `MLP`): `layers.{i}` linear layers with
+/// ReLU between them, none after the last.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// `num_layers` linear layers `input_dim -> hidden_dim -> ... -> output_dim` under
+    /// `vb.pp("layers")`.
+    pub fn new(
+        input_dim: usize,
+        hidden_dim: usize,
+        output_dim: usize,
+        num_layers: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let mut layers = Vec::with_capacity(num_layers);
+        for i in 0..num_layers {
+            let n_in = if i == 0 { input_dim } else { hidden_dim };
+            let n_out = if i + 1 == num_layers {
+                output_dim
+            } else {
+                hidden_dim
+            };
+            layers.push(Linear::new(n_in, n_out, vb.pp("layers").pp(i))?);
+        }
+        Ok(Self { layers })
+    }
+
+    /// `[..., input_dim]` -> `[..., output_dim]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut x = x.clone();
+        let last = self.layers.len().saturating_sub(1);
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(&x)?;
+            if i < last {
+                x = x.relu()?;
+            }
+        }
+        Ok(x)
+    }
+}
+
+/// Casts `x` to f32 if it is not already.
+pub(crate) fn to_f32(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() == DType::F32 {
+        Ok(x.clone())
+    } else {
+        Ok(x.to_dtype(DType::F32)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gradcheck::check_gradients;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn layer_norm_matches_definition_and_has_gradients() {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F64, &dev);
+        let ln = LayerNorm::new(5, vb).unwrap();
+        let row = [1f64, 2., 4., 8., -3.];
+        let x = Tensor::new(&[row, [0.5, 0.5, 0.5, 0.5, 1.0]], &dev).unwrap();
+        let y = ln.forward(&x).unwrap().to_vec2::<f64>().unwrap();
+        let m = row.iter().sum::<f64>() / 5.0;
+        let v = row.iter().map(|r| (r - m) * (r - m)).sum::<f64>() / 5.0;
+        for (j, r) in row.iter().enumerate() {
+            approx::assert_abs_diff_eq!(y[0][j], (r - m) / (v + 1e-5).sqrt(), epsilon = 1e-9);
+        }
+        // Non-trivial affine parameters, then finite differences for input, weight and bias.
+        for var in vm.all_vars() {
+            let vals: Vec<f64> = (0..var.elem_count())
+                .map(|i| 0.7 + 0.13 * i as f64)
+                .collect();
+            var.set(&Tensor::from_vec(vals, var.shape(), &dev).unwrap())
+                .unwrap();
+        }
+        let xv = Var::from_tensor(&x).unwrap();
+        let mut vars = vec![xv.clone()];
+        vars.extend(vm.all_vars());
+        check_gradients(&vars, || ln.forward(xv.as_tensor()));
+    }
+
+    #[test]
+    fn mlp_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F64, &dev);
+        let mlp = Mlp::new(4, 5, 6, 3, vb).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, 4), &dev).unwrap()).unwrap();
+        let mut vars = vec![x.clone()];
+        vars.extend(vm.all_vars());
+        check_gradients(&vars, || mlp.forward(x.as_tensor()));
+    }
+
+    #[test]
+    fn dropout_is_seeded_scaled_and_off_in_eval() {
+        let dev = Device::Cpu;
+        let x = Tensor::ones((200, 50), DType::F32, &dev).unwrap();
+        let a = Dropout::new(0.25, &DropoutRng::new(7))
+            .forward(&x, true)
+            .unwrap();
+        let b = Dropout::new(0.25, &DropoutRng::new(7))
+            .forward(&x, true)
+            .unwrap();
+        let c = Dropout::new(0.25, &DropoutRng::new(8))
+            .forward(&x, true)
+            .unwrap();
+        let av = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(av, b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert_ne!(av, c.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let zeros = av.iter().filter(|v| **v == 0.0).count() as f32 / av.len() as f32;
+        assert!((zeros - 0.25).abs() < 0.03, "dropped fraction {zeros}");
+        assert!(av
+            .iter()
+            .all(|v| *v == 0.0 || (*v - 1.0 / 0.75).abs() < 1e-6));
+        let e = Dropout::new(0.25, &DropoutRng::new(7))
+            .forward(&x, false)
+            .unwrap();
+        assert_eq!(e.sum_all().unwrap().to_scalar::<f32>().unwrap(), 10_000.0);
+    }
+}
