@@ -9,11 +9,17 @@
 //!
 //! The crate knows nothing of the network; see `docs/bin-cloud.md` for the formats.
 
+pub mod augment;
 pub mod cloud;
 pub mod dataset;
 pub mod error;
 pub mod exr;
+pub mod normalize;
+pub mod ply;
+pub mod resize;
 
 pub use cloud::{is_valid_point, CloudStats, StructuredCloud, MAX_CLOUD_POINTS, MAX_CLOUD_SIDE};
 pub use error::CloudError;
 pub use exr::{read_exr, write_exr, ChannelLayout, ExrCompression, ExrWriteOptions, LoadedCloud};
+pub use normalize::Normalization;
+pub use resize::{fit_geometry, fit_into, fit_to_input, FitGeometry};
