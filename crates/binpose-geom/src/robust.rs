@@ -1,0 +1,705 @@
+//! A consensus pose solver that uses every predicted segment (the paper's "future work").
+//!
+//! The paper's procedure trusts the 4 highest-scoring segments. When the detector repeats a
+//! side, misses one, or scores a distractor highly, the plane, the direction and above all the
+//! centre go wrong. This solver instead
+//!
+//! 1. finds the top plane by consensus: every pair of candidate segments proposes a plane, the
+//!    one supported by the most score x length of segments whose endpoints lie within
+//!    [`RobustConfig::plane_tolerance_mm`] wins, and is refitted by iteratively reweighted
+//!    least squares (Cauchy weights) over its inliers' endpoints;
+//! 2. drops segments off that plane and projects the rest into it;
+//! 3. takes the dominant in-plane direction from the score x length weighted segment angles
+//!    modulo 90 degrees (a rectangle's sides are 90 degrees apart);
+//! 4. fits a rectangle of the bin's outer length x width: each axis-aligned segment votes for
+//!    the centre (its side line +- half the size), the candidate with the lowest truncated
+//!    quadratic cost (side distances plus endpoints beyond the rectangle's corners) wins, for
+//!    both ways of laying the length along the two axes; then a damped Gauss-Newton/IRLS fit of
+//!    centre and angle to the endpoints' side distances.
+//!
+//! The result's x axis is the long side, z the top normal toward the camera (camera z
+//! component <= 0), translation the top's centre minus z x height / 2, as the paper's
+//! procedure. Of the two symmetric twins, the one whose x axis has a non-negative camera-x
+//! component is returned.
+
+use nalgebra::{Matrix3, Point3, Rotation3, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::paper::validate_inputs;
+use crate::{GeomError, Pose, Segment3, MIN_SEGMENT_LENGTH_MM};
+
+/// Outer dimensions of a bin (mm): the top rectangle is length x width, the origin is the
+/// bin's centre, `height_mm / 2` below the top.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BinDimensions {
+    /// Outer length of the top, along the bin's x axis (mm).
+    pub length_mm: f64,
+    /// Outer width of the top, along the bin's y axis (mm).
+    pub width_mm: f64,
+    /// Height (mm).
+    pub height_mm: f64,
+}
+
+impl BinDimensions {
+    /// Dimensions checked to be positive and finite; the longer of the two top sides becomes the
+    /// length.
+    pub fn new(length_mm: f64, width_mm: f64, height_mm: f64) -> Result<Self, GeomError> {
+        check_positive(length_mm, "length")?;
+        check_positive(width_mm, "width")?;
+        if !(height_mm.is_finite() && height_mm > 0.0) {
+            return Err(GeomError::NonPositiveBinHeight { value: height_mm });
+        }
+        Ok(Self {
+            length_mm: length_mm.max(width_mm),
+            width_mm: length_mm.min(width_mm),
+            height_mm,
+        })
+    }
+}
+
+impl BinDimensions {
+    /// The top rectangle's corners in the bin frame (mm), counter-clockwise seen from above:
+    /// `(+L/2, +W/2)`, `(-L/2, +W/2)`, `(-L/2, -W/2)`, `(+L/2, -W/2)`, all at `z = +H/2`.
+    pub fn top_corners_bin_mm(&self) -> [Point3<f64>; 4] {
+        let (l, w, h) = (
+            self.length_mm / 2.0,
+            self.width_mm / 2.0,
+            self.height_mm / 2.0,
+        );
+        [
+            Point3::new(l, w, h),
+            Point3::new(-l, w, h),
+            Point3::new(-l, -w, h),
+            Point3::new(l, -w, h),
+        ]
+    }
+
+    /// The four top edges in the camera frame (mm) for a pose: long side, short side, long
+    /// side, short side, each from one corner of [`Self::top_corners_bin_mm`] to the next.
+    pub fn top_edges_camera_mm(&self, pose: &Pose) -> [Segment3; 4] {
+        let c = self
+            .top_corners_bin_mm()
+            .map(|p| pose.transform_bin_to_camera(&p));
+        [
+            Segment3::new(c[0], c[1]),
+            Segment3::new(c[1], c[2]),
+            Segment3::new(c[2], c[3]),
+            Segment3::new(c[3], c[0]),
+        ]
+    }
+}
+
+fn check_positive(v: f64, what: &'static str) -> Result<(), GeomError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(GeomError::NonPositiveBinSize { what, value: v })
+    }
+}
+
+/// Tuning of [`robust_pose_from_segments`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobustConfig {
+    /// An endpoint within this distance of the top plane supports it (mm).
+    pub plane_tolerance_mm: f64,
+    /// Scale of the rectangle fit's robust loss: side distances beyond it count as outliers (mm).
+    pub side_tolerance_mm: f64,
+    /// A segment within this angle of a rectangle axis belongs to that axis (degrees).
+    pub angle_tolerance_deg: f64,
+    /// At most this many segments, the highest-scoring, are considered.
+    pub max_candidates: usize,
+    /// Segments scoring below this are ignored (unless fewer than 2 would remain).
+    pub min_score: f64,
+    /// Reweighting iterations of the plane and rectangle refits.
+    pub iterations: usize,
+}
+
+impl Default for RobustConfig {
+    fn default() -> Self {
+        Self {
+            plane_tolerance_mm: 15.0,
+            side_tolerance_mm: 15.0,
+            angle_tolerance_deg: 15.0,
+            max_candidates: 40,
+            min_score: 0.05,
+            iterations: 10,
+        }
+    }
+}
+
+/// The robust solver's result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobustFit {
+    /// Bin -> camera pose (mm).
+    pub pose: Pose,
+    /// Root mean square distance of the inliers' endpoints to the fitted rectangle's sides,
+    /// in-plane and out-of-plane together (mm).
+    pub residual_mm: f64,
+    /// Indices (into the caller's segments) of the segments that lie on the fitted rectangle.
+    pub inliers: Vec<usize>,
+    /// Top size used `[length, width]` (mm): the caller's, or the estimate when none was given.
+    pub top_size_mm: [f64; 2],
+}
+
+/// A candidate segment with its caller index and weight.
+#[derive(Debug, Clone, Copy)]
+struct Cand {
+    index: usize,
+    seg: Segment3,
+    weight: f64,
+    length: f64,
+}
+
+/// A plane through `origin` with unit `normal` (camera-z component <= 0).
+#[derive(Debug, Clone, Copy)]
+struct Plane {
+    origin: Point3<f64>,
+    normal: Vector3<f64>,
+}
+
+impl Plane {
+    fn distance(&self, p: &Point3<f64>) -> f64 {
+        self.normal.dot(&(p - self.origin))
+    }
+}
+
+fn cauchy(r: f64, scale: f64) -> f64 {
+    let u = r / scale;
+    1.0 / (1.0 + u * u)
+}
+
+fn truncated_sq(r: f64, scale: f64) -> f64 {
+    let u = r / scale;
+    (u * u).min(1.0)
+}
+
+/// Plane hypothesis through two segments, if they span one.
+fn plane_from_pair(a: &Segment3, b: &Segment3) -> Option<Plane> {
+    let da = a.direction_mm();
+    let db = b.direction_mm();
+    let mut n = da.cross(&db);
+    if n.norm() < 0.1 * da.norm() * db.norm() {
+        // (Nearly) parallel: the plane holding both lines.
+        let across = b.midpoint() - a.midpoint();
+        n = da.cross(&across);
+        if n.norm() < 1e-3 * da.norm() * across.norm().max(1e-12) || across.norm() < 1e-9 {
+            return None;
+        }
+    }
+    let mut normal = n.normalize();
+    if normal.z > 0.0 {
+        normal = -normal;
+    }
+    let origin = Point3::from((a.p1.coords + a.p2.coords + b.p1.coords + b.p2.coords) / 4.0);
+    Some(Plane { origin, normal })
+}
+
+/// Weighted least-squares plane of points with weights (smallest eigenvector of the weighted
+/// scatter matrix).
+fn weighted_plane(points: &[(Point3<f64>, f64)]) -> Option<Plane> {
+    let wsum: f64 = points.iter().map(|(_, w)| w).sum();
+    if wsum.is_nan() || wsum <= 0.0 {
+        return None;
+    }
+    let c = points
+        .iter()
+        .fold(Vector3::zeros(), |acc, (p, w)| acc + p.coords * *w)
+        / wsum;
+    let mut cov = Matrix3::zeros();
+    for (p, w) in points {
+        let d = p.coords - c;
+        cov += d * d.transpose() * *w;
+    }
+    let eig = cov.symmetric_eigen();
+    let vals = eig.eigenvalues;
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| vals[b].total_cmp(&vals[a]));
+    if vals[order[1]].is_nan() || vals[order[1]] <= 1e-12 * vals[order[0]].max(1e-300) {
+        return None;
+    }
+    let mut normal = eig.eigenvectors.column(order[2]).into_owned().normalize();
+    if normal.z > 0.0 {
+        normal = -normal;
+    }
+    Some(Plane {
+        origin: Point3::from(c),
+        normal,
+    })
+}
+
+/// Step 1: the top plane by consensus over segment pairs, refitted by IRLS.
+fn consensus_plane(cands: &[Cand], cfg: &RobustConfig) -> Result<Plane, GeomError> {
+    let tol = cfg.plane_tolerance_mm;
+    let support = |pl: &Plane| -> (f64, f64) {
+        let mut s = 0.0;
+        let mut sq = 0.0;
+        for c in cands {
+            let d1 = pl.distance(&c.seg.p1);
+            let d2 = pl.distance(&c.seg.p2);
+            if d1.abs() < tol && d2.abs() < tol {
+                s += c.weight * c.length;
+                sq += c.weight * (d1 * d1 + d2 * d2);
+            }
+        }
+        (s, sq)
+    };
+    let mut best: Option<(f64, f64, Plane)> = None;
+    for (i, a) in cands.iter().enumerate() {
+        for b in cands.iter().skip(i + 1) {
+            let Some(pl) = plane_from_pair(&a.seg, &b.seg) else {
+                continue;
+            };
+            let (s, sq) = support(&pl);
+            let better = match &best {
+                None => true,
+                Some((bs, bsq, _)) => {
+                    s > *bs * (1.0 + 1e-9) || (s >= *bs * (1.0 - 1e-9) && sq < *bsq)
+                }
+            };
+            if better {
+                best = Some((s, sq, pl));
+            }
+        }
+    }
+    let Some((_, _, mut plane)) = best else {
+        return Err(GeomError::NoPlane {
+            reason: "no two segments span a plane".to_string(),
+        });
+    };
+    for _ in 0..cfg.iterations {
+        let pts: Vec<(Point3<f64>, f64)> = cands
+            .iter()
+            .filter(|c| {
+                plane.distance(&c.seg.p1).abs() < tol && plane.distance(&c.seg.p2).abs() < tol
+            })
+            .flat_map(|c| {
+                [c.seg.p1, c.seg.p2]
+                    .into_iter()
+                    .map(move |p| (p, c.weight * cauchy(plane.distance(&p), tol / 2.0)))
+            })
+            .collect();
+        match weighted_plane(&pts) {
+            Some(p) => plane = p,
+            None => break,
+        }
+    }
+    Ok(plane)
+}
+
+/// A segment projected into the plane's 2D frame.
+#[derive(Debug, Clone, Copy)]
+struct Seg2 {
+    index: usize,
+    a: Vector2<f64>,
+    b: Vector2<f64>,
+    weight: f64,
+    plane_d: [f64; 2],
+}
+
+impl Seg2 {
+    fn angle(&self) -> f64 {
+        let d = self.b - self.a;
+        d.y.atan2(d.x)
+    }
+    fn length(&self) -> f64 {
+        (self.b - self.a).norm()
+    }
+    fn mid(&self) -> Vector2<f64> {
+        (self.a + self.b) / 2.0
+    }
+}
+
+/// Angle difference modulo 180 degrees, in `[0, pi/2]`.
+fn line_angle_diff(a: f64, b: f64) -> f64 {
+    let pi = std::f64::consts::PI;
+    let d = (a - b).rem_euclid(pi);
+    d.min(pi - d)
+}
+
+/// Which rectangle axis a segment lies along, if any: 0 = along `phi`, 1 = across.
+fn axis_of(s: &Seg2, phi: f64, tol: f64) -> Option<usize> {
+    let th = s.angle();
+    if line_angle_diff(th, phi) < tol {
+        Some(0)
+    } else if line_angle_diff(th, phi + std::f64::consts::FRAC_PI_2) < tol {
+        Some(1)
+    } else {
+        None
+    }
+}
+
+/// Dominant direction modulo 90 degrees from weight x length weighted angles.
+fn dominant_angle(segs: &[Seg2], around: Option<(f64, f64)>) -> Option<f64> {
+    let (mut c, mut s) = (0.0, 0.0);
+    for g in segs {
+        let th = g.angle();
+        if let Some((phi, tol)) = around {
+            if axis_of(g, phi, tol).is_none() {
+                continue;
+            }
+        }
+        let w = g.weight * g.length();
+        c += w * (4.0 * th).cos();
+        s += w * (4.0 * th).sin();
+    }
+    if c.hypot(s) < 1e-12 {
+        return None;
+    }
+    Some(s.atan2(c) / 4.0)
+}
+
+/// Rectangle state in the plane: centre, angle of the first axis, half sizes along both axes.
+#[derive(Debug, Clone, Copy)]
+struct Rect {
+    centre: Vector2<f64>,
+    phi: f64,
+    half: [f64; 2],
+}
+
+impl Rect {
+    fn axes(&self) -> [Vector2<f64>; 2] {
+        let (s, c) = self.phi.sin_cos();
+        [Vector2::new(c, s), Vector2::new(-s, c)]
+    }
+}
+
+/// Coordinates of `p` along the rectangle's two axes, relative to `origin`.
+fn coords(p: &Vector2<f64>, axes: &[Vector2<f64>; 2], origin: &Vector2<f64>) -> [f64; 2] {
+    let d = p - origin;
+    [axes[0].dot(&d), axes[1].dot(&d)]
+}
+
+/// Robust cost of a rectangle over the axis-aligned segments (side distances + overhang).
+fn rect_cost(segs: &[(Seg2, usize)], r: &Rect, scale: f64) -> f64 {
+    let axes = r.axes();
+    let mut cost = 0.0;
+    for (g, ax) in segs {
+        // A segment along axis `ax` lies on a side perpendicular to axis `other`.
+        let other = 1 - ax;
+        for p in [g.a, g.b] {
+            let q = coords(&p, &axes, &r.centre);
+            let side = q[other].abs() - r.half[other];
+            let over = (q[*ax].abs() - r.half[*ax] - scale / 2.0).max(0.0);
+            cost += g.weight * (truncated_sq(side, scale) + truncated_sq(over, scale));
+        }
+    }
+    cost
+}
+
+/// One axis of the centre: the candidate (side line +- half size) with the lowest cost.
+fn best_centre_coord(segs: &[(Seg2, usize)], axis: usize, r: &Rect, scale: f64) -> f64 {
+    let axes = r.axes();
+    let zero = Vector2::zeros();
+    let mut cands: Vec<f64> = Vec::new();
+    for (g, ax) in segs {
+        if *ax != axis {
+            // Perpendicular to `axis`: its coordinate along `axis` is a side line.
+            let m = coords(&g.mid(), &axes, &zero)[axis];
+            cands.push(m + r.half[axis]);
+            cands.push(m - r.half[axis]);
+        }
+    }
+    if cands.is_empty() {
+        // No side across this axis: centre of the parallel segments' extent.
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for (g, _) in segs {
+            for p in [g.a, g.b] {
+                let c = coords(&p, &axes, &zero)[axis];
+                lo = lo.min(c);
+                hi = hi.max(c);
+            }
+        }
+        return if lo <= hi { (lo + hi) / 2.0 } else { 0.0 };
+    }
+    let mut best = (f64::INFINITY, 0.0);
+    for c in cands {
+        let mut trial = *r;
+        let mut q = coords(&trial.centre, &axes, &zero);
+        q[axis] = c;
+        trial.centre = axes[0] * q[0] + axes[1] * q[1];
+        // Only terms that depend on this axis matter; the full cost is fine and simple.
+        let cost = rect_cost(segs, &trial, scale);
+        if cost < best.0 {
+            best = (cost, c);
+        }
+    }
+    best.1
+}
+
+/// Damped Gauss-Newton with Cauchy reweighting of centre and angle to the side distances.
+fn refine_rect(segs: &[(Seg2, usize)], mut r: Rect, scale: f64, iterations: usize) -> Rect {
+    for _ in 0..iterations {
+        let axes = r.axes();
+        let mut h = Matrix3::zeros();
+        let mut g = Vector3::zeros();
+        for (s, ax) in segs {
+            let other = 1 - ax;
+            for p in [s.a, s.b] {
+                let q = coords(&p, &axes, &r.centre);
+                let sign = if q[other] >= 0.0 { 1.0 } else { -1.0 };
+                let n = axes[other] * sign;
+                let res = n.dot(&(p - r.centre)) - r.half[other];
+                // d n / d phi: axis 0 -> axis 1, axis 1 -> -axis 0.
+                let dn = if other == 0 {
+                    axes[1] * sign
+                } else {
+                    -axes[0] * sign
+                };
+                let jac = Vector3::new(-n.x, -n.y, dn.dot(&(p - r.centre)));
+                let w = s.weight * cauchy(res, scale / 2.0);
+                h += jac * jac.transpose() * w;
+                g += jac * (w * res);
+            }
+        }
+        // Damping keeps an unconstrained direction (e.g. no side across an axis) in place.
+        let damp = 1e-6 * (h.trace() + 1e-12);
+        h += Matrix3::from_diagonal(&Vector3::new(damp, damp, damp * 1e-4));
+        let Some(step) = h.lu().solve(&(-g)) else {
+            break;
+        };
+        if !step.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        r.centre += Vector2::new(step.x, step.y);
+        r.phi += step.z;
+        if step.norm() < 1e-10 {
+            break;
+        }
+    }
+    r
+}
+
+/// Estimate the top's extent along each rectangle axis from the segments: the larger of the
+/// separation of the two side lines across the axis (when both are seen) and the longest
+/// segment along the axis.
+fn estimate_half_sizes(segs: &[(Seg2, usize)], phi: f64) -> [f64; 2] {
+    let r = Rect {
+        centre: Vector2::zeros(),
+        phi,
+        half: [0.0; 2],
+    };
+    let axes = r.axes();
+    let zero = Vector2::zeros();
+    let mut half = [0.0f64; 2];
+    for (axis, h) in half.iter_mut().enumerate() {
+        let longest = segs
+            .iter()
+            .filter(|(_, ax)| *ax == axis)
+            .map(|(g, _)| g.length())
+            .fold(0.0f64, f64::max);
+        let lines: Vec<f64> = segs
+            .iter()
+            .filter(|(_, ax)| *ax != axis)
+            .map(|(g, _)| coords(&g.mid(), &axes, &zero)[axis])
+            .collect();
+        let sep = match (
+            lines.iter().copied().reduce(f64::min),
+            lines.iter().copied().reduce(f64::max),
+        ) {
+            (Some(lo), Some(hi)) => hi - lo,
+            _ => 0.0,
+        };
+        *h = longest.max(sep) / 2.0;
+    }
+    half
+}
+
+/// Robust bin pose from all predicted segments (mm, camera frame) and their scores.
+///
+/// * `segments`, `scores`: `[n]` predictions, `n >= 2`, scores >= 0 used as weights (only the
+///   [`RobustConfig::max_candidates`] highest, at least [`RobustConfig::min_score`]).
+/// * `bin_height_mm`: the bin's height; the origin is `bin_height_mm / 2` below the top.
+/// * `top_size_mm`: `[length, width]` of the top's outer rectangle (any order). When `None`
+///   the size is estimated from the in-plane segments (see `estimate_half_sizes`: per axis the
+///   larger of the two side lines' separation and the longest segment along it), which
+///   underestimates the size when a side is missing or short; give the size whenever known.
+///
+/// Errors as [`crate::pose_from_segments`] for bad input, [`GeomError::NoPlane`] when no two
+/// segments span a plane and [`GeomError::NoRectangle`] when no axis-aligned segments remain.
+pub fn robust_pose_from_segments(
+    segments: &[Segment3],
+    scores: &[f64],
+    bin_height_mm: f64,
+    top_size_mm: Option<[f64; 2]>,
+    config: &RobustConfig,
+) -> Result<RobustFit, GeomError> {
+    validate_inputs(segments, scores, bin_height_mm, 2)?;
+    if let Some([l, w]) = top_size_mm {
+        check_positive(l, "length")?;
+        check_positive(w, "width")?;
+    }
+    // Candidates: the highest-scoring non-degenerate segments.
+    let order = crate::top_k_by_score(scores, segments.len());
+    let mut all: Vec<Cand> = order
+        .iter()
+        .filter_map(|&i| {
+            let seg = *segments.get(i)?;
+            let length = seg.length_mm();
+            let score = scores.get(i).copied()?.max(0.0);
+            (length >= MIN_SEGMENT_LENGTH_MM).then_some(Cand {
+                index: i,
+                seg,
+                weight: score,
+                length,
+            })
+        })
+        .collect();
+    let confident = all.iter().filter(|c| c.weight >= config.min_score).count();
+    all.truncate(confident.max(2).min(config.max_candidates.max(2)));
+    if all.len() < 2 {
+        return Err(GeomError::TooFewSegments {
+            got: all.len(),
+            min: 2,
+        });
+    }
+    if all.iter().all(|c| c.weight <= 0.0) {
+        for c in &mut all {
+            c.weight = 1.0;
+        }
+    }
+
+    let plane = consensus_plane(&all, config)?;
+    let tol = config.plane_tolerance_mm;
+    // In-plane basis: u the camera x axis projected into the plane (or camera y).
+    let n = plane.normal;
+    let mut u = Vector3::x() - n * n.x;
+    if u.norm() < 1e-6 {
+        u = Vector3::y() - n * n.y;
+    }
+    let u = u.normalize();
+    let v = n.cross(&u);
+    let to2 = |p: &Point3<f64>| {
+        let d = p - plane.origin;
+        Vector2::new(d.dot(&u), d.dot(&v))
+    };
+    let in_plane: Vec<Seg2> = all
+        .iter()
+        .filter_map(|c| {
+            let d1 = plane.distance(&c.seg.p1);
+            let d2 = plane.distance(&c.seg.p2);
+            (d1.abs() < tol && d2.abs() < tol).then(|| Seg2 {
+                index: c.index,
+                a: to2(&c.seg.p1),
+                b: to2(&c.seg.p2),
+                weight: c.weight,
+                plane_d: [d1, d2],
+            })
+        })
+        .collect();
+
+    let angle_tol = config.angle_tolerance_deg.to_radians();
+    let phi0 = dominant_angle(&in_plane, None).ok_or_else(|| GeomError::NoRectangle {
+        reason: "in-plane segments have no dominant direction".to_string(),
+    })?;
+    let phi = dominant_angle(&in_plane, Some((phi0, angle_tol))).unwrap_or(phi0);
+    let aligned: Vec<(Seg2, usize)> = in_plane
+        .iter()
+        .filter_map(|g| axis_of(g, phi, angle_tol).map(|ax| (*g, ax)))
+        .collect();
+    if aligned.len() < 2 {
+        return Err(GeomError::NoRectangle {
+            reason: format!(
+                "{} axis-aligned segment(s) in the top plane, need 2",
+                aligned.len()
+            ),
+        });
+    }
+
+    let scale = config.side_tolerance_mm;
+    let layouts: Vec<[f64; 2]> = match top_size_mm {
+        Some([l, w]) => vec![[l / 2.0, w / 2.0], [w / 2.0, l / 2.0]],
+        None => vec![estimate_half_sizes(&aligned, phi)],
+    };
+    let mut best: Option<(f64, Rect)> = None;
+    for half in layouts {
+        let mut r = Rect {
+            centre: Vector2::zeros(),
+            phi,
+            half,
+        };
+        let axes = r.axes();
+        let zero = Vector2::zeros();
+        let mut q = coords(&r.centre, &axes, &zero);
+        q[0] = best_centre_coord(&aligned, 0, &r, scale);
+        r.centre = axes[0] * q[0] + axes[1] * q[1];
+        q[1] = best_centre_coord(&aligned, 1, &r, scale);
+        r.centre = axes[0] * q[0] + axes[1] * q[1];
+        // Again along axis 0 now that axis 1 is placed (the overhang terms couple them).
+        q[0] = best_centre_coord(&aligned, 0, &r, scale);
+        r.centre = axes[0] * q[0] + axes[1] * q[1];
+        let r = refine_rect(&aligned, r, scale, config.iterations);
+        let cost = rect_cost(&aligned, &r, scale);
+        if best.as_ref().is_none_or(|(c, _)| cost < *c) {
+            best = Some((cost, r));
+        }
+    }
+    let Some((_, rect)) = best else {
+        return Err(GeomError::NoRectangle {
+            reason: "no rectangle layout".to_string(),
+        });
+    };
+
+    // Inliers and residual against the final rectangle.
+    let axes = rect.axes();
+    let mut inliers = Vec::new();
+    let (mut sq, mut count) = (0.0, 0usize);
+    for g in &in_plane {
+        let Some(ax) = axis_of(g, rect.phi, angle_tol) else {
+            continue;
+        };
+        let other = 1 - ax;
+        let res: Vec<f64> = [g.a, g.b]
+            .iter()
+            .map(|p| coords(p, &axes, &rect.centre)[other].abs() - rect.half[other])
+            .collect();
+        if res.iter().all(|r| r.abs() < scale) {
+            inliers.push(g.index);
+            for (r, d) in res.iter().zip(g.plane_d) {
+                sq += r * r + d * d;
+                count += 1;
+            }
+        }
+    }
+    inliers.sort_unstable();
+    let residual_mm = if count > 0 {
+        (sq / count as f64).sqrt()
+    } else {
+        f64::NAN
+    };
+
+    // Long side = the axis with the larger half size.
+    let long_axis = if rect.half[0] >= rect.half[1] { 0 } else { 1 };
+    let dir2 = axes[long_axis];
+    let mut x = (u * dir2.x + v * dir2.y).normalize();
+    if x.x < 0.0 || (x.x == 0.0 && x.y < 0.0) {
+        x = -x;
+    }
+    let z = n;
+    let y = z.cross(&x);
+    let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
+    let c3 = plane.origin + u * rect.centre.x + v * rect.centre.y;
+    let translation_mm = c3.coords - z * (bin_height_mm / 2.0);
+    let top_size_mm = [2.0 * rect.half[long_axis], 2.0 * rect.half[1 - long_axis]];
+    Ok(RobustFit {
+        pose: Pose::new(rotation, translation_mm),
+        residual_mm,
+        inliers,
+        top_size_mm,
+    })
+}
+
+/// [`robust_pose_from_segments`] with the bin's full dimensions.
+pub fn robust_pose_with_dimensions(
+    segments: &[Segment3],
+    scores: &[f64],
+    dims: &BinDimensions,
+    config: &RobustConfig,
+) -> Result<RobustFit, GeomError> {
+    robust_pose_from_segments(
+        segments,
+        scores,
+        dims.height_mm,
+        Some([dims.length_mm, dims.width_mm]),
+        config,
+    )
+}
