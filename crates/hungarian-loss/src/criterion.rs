@@ -1,0 +1,320 @@
+//! The set criterion: matching plus the weighted sum of every loss term over the last decoder
+//! layer and (with `aux_loss`) every earlier decoder layer, each layer with its own matching,
+//! as the reference's `SetCriterion.forward` and its training loop's weighted sum.
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::loss::{
+    check_layer, loss_labels, loss_labels_focal, loss_lines, num_targets_normaliser, scalar_value,
+};
+use crate::matcher::{HungarianMatcher, Matching};
+use crate::target::Target;
+
+/// Loss and matching configuration, with the reference's argument names and defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LossConfig {
+    /// Matching weight of the class cost (`-p_line`). Default 1.
+    pub set_cost_class: f64,
+    /// Matching weight of the L1 line cost. Default 5.
+    pub set_cost_line: f64,
+    /// Class weight of "no object" in the label loss. Default 0.1.
+    pub eos_coef: f64,
+    /// Weight of the L1 line loss in the total. Default 5.
+    pub line_loss_coef: f64,
+    /// Use the focal label loss (the reference's `label_loss_func = focal_loss`, stage 3)
+    /// instead of cross-entropy. Default false.
+    pub focal: bool,
+    /// Focal exponent (the reference's `label_loss_params = {"gamma": ...}`). Default 2.
+    pub focal_gamma: f64,
+    /// Add the losses of every earlier decoder layer. Default true.
+    pub aux_loss: bool,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            set_cost_class: 1.0,
+            set_cost_line: 5.0,
+            eos_coef: 0.1,
+            line_loss_coef: 5.0,
+            focal: false,
+            focal_gamma: 2.0,
+            aux_loss: true,
+        }
+    }
+}
+
+impl LossConfig {
+    /// Checks that every weight is finite and non-negative and the matching costs are not
+    /// both zero.
+    pub fn validate(&self) -> Result<()> {
+        HungarianMatcher::new(self.set_cost_class, self.set_cost_line)?;
+        for (name, v) in [
+            ("eos_coef", self.eos_coef),
+            ("line_loss_coef", self.line_loss_coef),
+            ("focal_gamma", self.focal_gamma),
+        ] {
+            if !v.is_finite() || v < 0.0 {
+                return Err(Error::Config(format!(
+                    "{name} must be finite and >= 0, got {v}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One named loss term of a [`LossBreakdown`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LossTerm {
+    /// Reference name: `loss_ce`, `loss_line`, and `loss_ce_{i}`, `loss_line_{i}` for the
+    /// auxiliary output of decoder layer `i`.
+    pub name: String,
+    /// Unweighted value.
+    pub value: f32,
+    /// Its weight in the total.
+    pub weight: f64,
+}
+
+impl LossTerm {
+    /// `value * weight`.
+    pub fn scaled(&self) -> f64 {
+        f64::from(self.value) * self.weight
+    }
+}
+
+/// The result of [`SetCriterion::compute`].
+#[derive(Debug, Clone)]
+pub struct LossBreakdown {
+    /// Weighted sum of every term, a scalar tensor to call `backward` on.
+    pub total: Tensor,
+    /// `total` as a number.
+    pub total_value: f32,
+    /// Every term, last layer first, then the auxiliary layers in decoder order.
+    pub terms: Vec<LossTerm>,
+    /// The matching of each layer used, in the order of the `outputs` given.
+    pub matches: Vec<Vec<Matching>>,
+}
+
+impl LossBreakdown {
+    /// The term called `name`.
+    pub fn term(&self, name: &str) -> Option<&LossTerm> {
+        self.terms.iter().find(|t| t.name == name)
+    }
+}
+
+/// Matching plus losses: the reference's `SetCriterion` with its `weight_dict`.
+#[derive(Debug, Clone)]
+pub struct SetCriterion {
+    config: LossConfig,
+    matcher: HungarianMatcher,
+}
+
+/// Names of the per-layer terms, in the order they are computed.
+const TERMS: [&str; 2] = ["loss_ce", "loss_line"];
+
+impl SetCriterion {
+    /// A criterion for a validated `config`.
+    pub fn new(config: LossConfig) -> Result<Self> {
+        config.validate()?;
+        let matcher = HungarianMatcher::new(config.set_cost_class, config.set_cost_line)?;
+        Ok(Self { config, matcher })
+    }
+
+    /// Its configuration.
+    pub fn config(&self) -> &LossConfig {
+        &self.config
+    }
+
+    /// Its matcher.
+    pub fn matcher(&self) -> &HungarianMatcher {
+        &self.matcher
+    }
+
+    /// The weight table (the reference's `weight_dict`) for `num_aux` auxiliary layers:
+    /// `loss_ce` 1, `loss_line` `line_loss_coef`, and the same for `loss_*_{i}`, `i < num_aux`.
+    pub fn weight_table(&self, num_aux: usize) -> Vec<(String, f64)> {
+        (0..=num_aux)
+            .flat_map(|layer| {
+                TERMS.iter().map(move |term| {
+                    let name = if layer == 0 {
+                        (*term).to_string()
+                    } else {
+                        format!("{term}_{}", layer - 1)
+                    };
+                    (name, self.term_weight(term))
+                })
+            })
+            .collect()
+    }
+
+    fn term_weight(&self, term: &str) -> f64 {
+        if term == "loss_line" {
+            self.config.line_loss_coef
+        } else {
+            1.0
+        }
+    }
+
+    /// Computes every loss term and their weighted total.
+    ///
+    /// `outputs`: the last decoder layer's `(pred_logits [B, Q, 2], pred_lines [B, Q, 6])`
+    /// first, then the auxiliary outputs of decoder layers `0 .. L-1` in order (the
+    /// reference's `aux_outputs`); the auxiliary ones are ignored when `aux_loss` is off.
+    /// `targets`: `B` entries. Each layer gets its own matching; every layer's L1 term is
+    /// divided by the same [`num_targets_normaliser`].
+    pub fn compute(
+        &self,
+        outputs: &[(Tensor, Tensor)],
+        targets: &[Target],
+    ) -> Result<LossBreakdown> {
+        let layers = match (outputs, self.config.aux_loss) {
+            ([], _) => return Err(Error::NoOutputs),
+            (all, true) => all,
+            (all, false) => &all[..1],
+        };
+        let num_targets = num_targets_normaliser(targets);
+        let mut terms = Vec::with_capacity(2 * layers.len());
+        let mut all_matches = Vec::with_capacity(layers.len());
+        let mut total: Option<Tensor> = None;
+        for (layer, (logits, lines)) in layers.iter().enumerate() {
+            check_layer(logits, lines, targets)?;
+            let matches = self.matcher.match_batch(logits, lines, targets)?;
+            let ce = if self.config.focal {
+                loss_labels_focal(
+                    logits,
+                    &matches,
+                    self.config.eos_coef,
+                    self.config.focal_gamma,
+                )?
+            } else {
+                loss_labels(logits, &matches, self.config.eos_coef)?
+            };
+            let line = loss_lines(lines, targets, &matches, num_targets)?;
+            for (term, value) in TERMS.iter().zip([ce, line]) {
+                let weight = self.term_weight(term);
+                let name = if layer == 0 {
+                    (*term).to_string()
+                } else {
+                    format!("{term}_{}", layer - 1)
+                };
+                terms.push(LossTerm {
+                    name,
+                    value: scalar_value(&value)?,
+                    weight,
+                });
+                let scaled = value.affine(weight, 0.0)?;
+                total = Some(match total {
+                    None => scaled,
+                    Some(t) => (t + scaled)?,
+                });
+            }
+            all_matches.push(matches);
+        }
+        let total = total.ok_or(Error::NoOutputs)?;
+        Ok(LossBreakdown {
+            total_value: scalar_value(&total)?,
+            total,
+            terms,
+            matches: all_matches,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    fn layer(seed: f32, b: usize, q: usize) -> (Tensor, Tensor) {
+        let dev = Device::Cpu;
+        let lg: Vec<f32> = (0..b * q * 2)
+            .map(|i| ((i as f32 + seed) * 0.37).sin())
+            .collect();
+        let ln: Vec<f32> = (0..b * q * 6)
+            .map(|i| ((i as f32 + seed) * 0.91).cos())
+            .collect();
+        (
+            Tensor::from_vec(lg, (b, q, 2), &dev).unwrap(),
+            Tensor::from_vec(ln, (b, q, 6), &dev).unwrap(),
+        )
+    }
+
+    #[test]
+    fn weight_table_names_follow_the_reference() {
+        let c = SetCriterion::new(LossConfig::default()).unwrap();
+        let names: Vec<_> = c.weight_table(2).into_iter().collect();
+        assert_eq!(
+            names,
+            vec![
+                ("loss_ce".to_string(), 1.0),
+                ("loss_line".to_string(), 5.0),
+                ("loss_ce_0".to_string(), 1.0),
+                ("loss_line_0".to_string(), 5.0),
+                ("loss_ce_1".to_string(), 1.0),
+                ("loss_line_1".to_string(), 5.0),
+            ]
+        );
+    }
+
+    #[test]
+    fn aux_outputs_add_terms_only_with_aux_loss() {
+        let targets = vec![Target::new(vec![[0.2; 6]]), Target::new(vec![[0.1; 6]; 2])];
+        let outputs = vec![layer(0.0, 2, 3), layer(1.0, 2, 3), layer(2.0, 2, 3)];
+        let with = SetCriterion::new(LossConfig::default()).unwrap();
+        let out = with.compute(&outputs, &targets).unwrap();
+        let names: Vec<_> = out.terms.iter().map(|t| t.name.as_str()).collect();
+        let table: Vec<_> = with.weight_table(2).into_iter().map(|(n, _)| n).collect();
+        assert_eq!(names, table);
+        assert_eq!(out.matches.len(), 3);
+        let without = SetCriterion::new(LossConfig {
+            aux_loss: false,
+            ..LossConfig::default()
+        })
+        .unwrap();
+        let last = without.compute(&outputs, &targets).unwrap();
+        assert_eq!(last.terms.len(), 2);
+        assert_eq!(last.terms, out.terms[..2].to_vec());
+        let aux_part: f64 = out.terms[2..].iter().map(LossTerm::scaled).sum();
+        let diff = f64::from(out.total_value - last.total_value);
+        assert!((diff - aux_part).abs() < 1e-4, "{diff} vs {aux_part}");
+    }
+
+    #[test]
+    fn errors_name_the_problem() {
+        let c = SetCriterion::new(LossConfig::default()).unwrap();
+        assert!(matches!(c.compute(&[], &[]), Err(Error::NoOutputs)));
+        let targets = vec![Target::default()];
+        assert!(matches!(
+            c.compute(&[layer(0.0, 2, 3)], &targets),
+            Err(Error::BatchSize { .. })
+        ));
+        let bad = (
+            Tensor::zeros((1, 3, 3), DType::F32, &Device::Cpu).unwrap(),
+            layer(0.0, 1, 3).1,
+        );
+        assert!(matches!(
+            c.compute(&[bad], &targets),
+            Err(Error::Shape { .. })
+        ));
+        assert!(SetCriterion::new(LossConfig {
+            eos_coef: -1.0,
+            ..LossConfig::default()
+        })
+        .is_err());
+    }
+
+    #[test]
+    fn config_reads_reference_names_with_defaults() {
+        let cfg: LossConfig =
+            serde_json::from_str(r#"{"set_cost_line": 2.0, "focal": true}"#).unwrap();
+        assert_eq!(cfg.set_cost_line, 2.0);
+        assert!(cfg.focal);
+        assert_eq!(cfg.eos_coef, 0.1);
+        assert_eq!(cfg.set_cost_class, 1.0);
+        assert!(cfg.aux_loss);
+    }
+}

@@ -1,0 +1,55 @@
+//! Ground truth of one sample.
+
+use candle_core::{DType, Tensor};
+
+use crate::error::{Error, Result};
+
+/// The ground-truth line segments of one sample (the bin's top edges).
+///
+/// Each line is `[x0, y0, z0, x1, y1, z1]`: two 3D endpoints in the network's normalised
+/// coordinates (the same frame and scaling as `pred_lines`). All lines have the class
+/// "line" (index 0); the reference's `labels` are therefore implicit.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Target {
+    /// Ground-truth segments, `[T][6]`.
+    pub lines: Vec<[f32; 6]>,
+}
+
+impl Target {
+    /// A target from its segments.
+    pub fn new(lines: Vec<[f32; 6]>) -> Self {
+        Self { lines }
+    }
+
+    /// A target from a `[T, 6]` tensor (any float dtype, any device).
+    pub fn from_tensor(lines: &Tensor) -> Result<Self> {
+        let dims = lines.dims();
+        if dims.len() != 2 || dims.get(1) != Some(&6) {
+            return Err(Error::Shape {
+                name: "target lines",
+                got: dims.to_vec(),
+                expected: "[T, 6]".into(),
+            });
+        }
+        let rows = lines.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let lines = rows
+            .into_iter()
+            .map(|r| {
+                let mut line = [0.0f32; 6];
+                line.iter_mut().zip(r).for_each(|(d, s)| *d = s);
+                line
+            })
+            .collect();
+        Ok(Self { lines })
+    }
+
+    /// Number of ground-truth segments.
+    pub fn len(&self) -> usize {
+        self.lines.len()
+    }
+
+    /// Whether the sample has no segment.
+    pub fn is_empty(&self) -> bool {
+        self.lines.is_empty()
+    }
+}
