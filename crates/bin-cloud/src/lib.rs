@@ -10,6 +10,8 @@
 //! The crate knows nothing of the network; see `docs/bin-cloud.md` for the formats.
 
 pub mod augment;
+pub mod bin_model;
+pub mod catalog;
 pub mod cloud;
 pub mod dataset;
 pub mod error;
@@ -18,7 +20,9 @@ pub mod normalize;
 pub mod ply;
 pub mod resize;
 
+pub use catalog::BinCatalog;
 pub use cloud::{is_valid_point, CloudStats, StructuredCloud, MAX_CLOUD_POINTS, MAX_CLOUD_SIDE};
+pub use dataset::{Dataset, DatasetEntry, DatasetJson, Sample, Split};
 pub use error::CloudError;
 pub use exr::{read_exr, write_exr, ChannelLayout, ExrCompression, ExrWriteOptions, LoadedCloud};
 pub use normalize::Normalization;
