@@ -1,2 +1,58 @@
-//! binpose command-line tool.
-fn main() {}
+//! `binpose`: 6DoF pose of industrial bins from structured point clouds.
+//!
+//! Every command exits 0 on success; on bad input it prints one line on stderr naming the file
+//! and what is wrong, and exits non-zero. Outputs are written to a temporary file first and
+//! renamed into place, so a failed run never leaves a half-written file behind or destroys an
+//! earlier one.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+mod io;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Estimate the 6DoF pose of an industrial bin from a structured point cloud.
+///
+/// Scans are H x W images of camera-frame X, Y, Z in millimetres (x right, y down, z forward),
+/// as OpenEXR (channels B,G,R or X,Y,Z, float or half) or PLY. A missing point is (0, 0, 0).
+#[derive(Parser)]
+#[command(name = "binpose", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print a scan's size, valid and NaN/Inf point counts, and XYZ ranges and means.
+    Info(cmd::info::InfoArgs),
+    /// Convert a scan between EXR and PLY (by the output's extension).
+    Convert(cmd::convert::ConvertArgs),
+    /// Solve bin poses from 3D line segments given in a JSON file (the geometry interface).
+    PoseFromLines(cmd::pose::PoseArgs),
+}
+
+fn main() -> ExitCode {
+    // A bug must still end in one readable line, not a backtrace.
+    std::panic::set_hook(Box::new(|info| {
+        eprintln!("binpose: internal error: {info}");
+    }));
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Info(a) => cmd::info::run(a),
+        Command::Convert(a) => cmd::convert::run(a),
+        Command::PoseFromLines(a) => cmd::pose::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let msg = format!("{e:#}").replace('\n', " ");
+            eprintln!("binpose: error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,166 @@
+//! End-to-end tests of the `binpose` binary: outputs, exit codes and one-line errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_binpose"))
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("binpose runs")
+}
+
+/// A failed command: non-zero exit, exactly one line on stderr that mentions `needle`, no panic.
+fn assert_one_line_error(out: &Output, needle: &str) {
+    assert!(!out.status.success(), "expected failure");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "stderr: {err}");
+    assert!(err.contains(needle), "stderr {err:?} lacks {needle:?}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn info_json_has_exactly_the_documented_keys() {
+    let scan = repo().join("fixtures/bin-cloud/opencv_f32_zip.exr");
+    let out = run(&["info", scan.to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(stdout.trim().lines().count(), 1);
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let obj = v.as_object().unwrap();
+    let mut keys: Vec<&str> = obj.keys().map(String::as_str).collect();
+    keys.sort_unstable();
+    assert_eq!(
+        keys,
+        [
+            "height",
+            "max_mm",
+            "mean_mm",
+            "min_mm",
+            "nan_points",
+            "valid_points",
+            "width"
+        ]
+    );
+    assert_eq!(v["width"], 23);
+    assert_eq!(v["height"], 37);
+    let valid = v["valid_points"].as_u64().unwrap();
+    let nan = v["nan_points"].as_u64().unwrap();
+    assert!(valid > 0 && valid + nan <= 23 * 37);
+    for k in ["min_mm", "max_mm", "mean_mm"] {
+        assert_eq!(v[k].as_array().unwrap().len(), 3);
+    }
+    assert!(v["min_mm"][2].as_f64().unwrap() <= v["mean_mm"][2].as_f64().unwrap());
+}
+
+#[test]
+fn convert_round_trips_exr_through_ply() {
+    let dir = tempfile::tempdir().unwrap();
+    let scan = repo().join("fixtures/bin-cloud/opencv_f32_zip.exr");
+    let ply = dir.path().join("scan.ply");
+    let exr = dir.path().join("back.exr");
+    assert!(
+        run(&["convert", scan.to_str().unwrap(), ply.to_str().unwrap()])
+            .status
+            .success()
+    );
+    assert!(
+        run(&["convert", ply.to_str().unwrap(), exr.to_str().unwrap()])
+            .status
+            .success()
+    );
+    let a = bin_cloud::read_exr(&scan).unwrap().cloud;
+    let b = bin_cloud::read_exr(&exr).unwrap().cloud;
+    assert_eq!(a, b);
+}
+
+#[test]
+fn bad_scans_fail_with_one_line_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let garbage = dir.path().join("garbage.exr");
+    std::fs::write(&garbage, b"not an exr at all").unwrap();
+    assert_one_line_error(&run(&["info", garbage.to_str().unwrap()]), "garbage.exr");
+
+    let truncated = dir.path().join("truncated.exr");
+    let bytes = std::fs::read(repo().join("fixtures/bin-cloud/opencv_f32_zip.exr")).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    assert_one_line_error(
+        &run(&["info", truncated.to_str().unwrap()]),
+        "truncated.exr",
+    );
+
+    // A header that claims 10^12 points is an error, not an allocation.
+    let huge = dir.path().join("huge.ply");
+    std::fs::write(
+        &huge,
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+    )
+    .unwrap();
+    assert_one_line_error(&run(&["info", huge.to_str().unwrap()]), "huge.ply");
+
+    assert_one_line_error(&run(&["info", "/definitely/missing.exr"]), "missing.exr");
+}
+
+#[test]
+fn pose_from_lines_solves_good_cases_and_reports_bad_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("poses.json");
+    let input = repo().join("fixtures/examples/cases.json");
+    let out = run(&[
+        "pose-from-lines",
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out_path.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out_path).unwrap()).unwrap();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo().join("fixtures/examples/expected_poses.json")).unwrap(),
+    )
+    .unwrap();
+    let poses = poses["poses"].as_array().unwrap();
+    assert_eq!(poses.len(), 4);
+    // The three good cases are within a few mm of the generating pose (1 mm endpoint noise).
+    for (got, want) in poses.iter().zip(expected["poses"].as_array().unwrap()) {
+        for k in 0..3 {
+            let d = got["t"][k].as_f64().unwrap() - want["t"][k].as_f64().unwrap();
+            assert!(d.abs() < 5.0, "{got} vs {want}");
+        }
+    }
+    assert!(poses[3]["error"].as_str().is_some_and(|e| !e.is_empty()));
+}
+
+#[test]
+fn failed_run_keeps_an_existing_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("poses.json");
+    std::fs::write(&out_path, "precious").unwrap();
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, "{\"cases\": 3}").unwrap();
+    let out = run(&[
+        "pose-from-lines",
+        "--input",
+        bad.to_str().unwrap(),
+        "--output",
+        out_path.to_str().unwrap(),
+    ]);
+    assert_one_line_error(&out, "bad.json");
+    assert_eq!(std::fs::read_to_string(&out_path).unwrap(), "precious");
+    // No temporary file left behind.
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+}
