@@ -1,10 +1,99 @@
-//! `cargo xtask synth` (being written).
+//! `cargo xtask synth`: render a synthetic dataset in the published layout (crate `bin-synth`).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use bin_synth::{write_dataset, DatasetSpec, SynthConfig};
+use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `cargo xtask synth`.
 #[derive(clap::Args)]
-pub struct SynthArgs {}
+pub struct SynthArgs {
+    /// Dataset root to write (dataset.json, scans/, bin_models/, lines/, previews/).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Training scenes.
+    #[arg(long, default_value_t = 75)]
+    pub scenes: u32,
+    /// Views (scans) per scene.
+    #[arg(long, default_value_t = 20)]
+    pub views: u32,
+    /// Scan size WIDTHxHEIGHT, px (intrinsics scaled from the 2064x1544, fx = 2240 sensor).
+    #[arg(long, default_value = "516x386")]
+    pub size: String,
+    /// Master seed (the same seed gives byte-identical files).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Held-out test scenes.
+    #[arg(long, default_value_t = 0)]
+    pub test_scenes: u32,
+    /// Held-out validation scenes.
+    #[arg(long, default_value_t = 0)]
+    pub val_scenes: u32,
+    /// Also write previews/<scene>/scan_NNN.png (depth colour map + ground-truth edges).
+    #[arg(long)]
+    pub previews: bool,
+}
+
+fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--size {s:?}: expected WIDTHxHEIGHT, e.g. 516x386"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--size {s:?}: bad width"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--size {s:?}: bad height"))?;
+    if w < 8 || h < 8 || w > 8192 || h > 8192 {
+        bail!("--size {s:?}: each side must be within 8..=8192 px");
+    }
+    Ok((w, h))
+}
 
 /// Runs `cargo xtask synth`.
-pub fn run(_args: SynthArgs) -> anyhow::Result<()> {
-    anyhow::bail!("cargo xtask synth is not available yet")
+pub fn run(args: SynthArgs) -> anyhow::Result<()> {
+    let (w, h) = parse_size(&args.size)?;
+    let spec = DatasetSpec {
+        root: args.out.clone(),
+        train_scenes: args.scenes,
+        val_scenes: args.val_scenes,
+        test_scenes: args.test_scenes,
+        views_per_scene: args.views,
+        seed: args.seed,
+        config: SynthConfig::for_size(w, h),
+        previews: args.previews,
+    };
+    let total = (args.scenes + args.val_scenes + args.test_scenes) as u64 * args.views as u64;
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scans ({per_sec}, eta {eta})",
+        )
+        .context("progress bar template")?,
+    );
+    let start = Instant::now();
+    let report = write_dataset(&spec, &|| bar.inc(1))
+        .with_context(|| format!("writing the synthetic dataset to {}", args.out.display()))?;
+    bar.finish();
+    let secs = start.elapsed().as_secs_f64();
+    let n = report.total_scans();
+    println!(
+        "wrote {n} scans ({} train / {} val / {} test; {} views given up) at {w}x{h} to {} in {secs:.1} s ({:.1} scans/s)",
+        report.train.scans,
+        report.val.scans,
+        report.test.scans,
+        report.train.skipped + report.val.skipped + report.test.skipped,
+        args.out.display(),
+        n as f64 / secs.max(1e-9),
+    );
+    println!(
+        "lines dir: {}  bin models: {}",
+        report.lines_dir.display(),
+        report.model_ids.len()
+    );
+    Ok(())
 }
