@@ -46,7 +46,7 @@ impl MultiheadAttention {
         )?;
         let in_proj_bias =
             vb.get_with_hints(3 * embed_dim, "in_proj_bias", candle_nn::Init::Const(0.0))?;
-        let out_proj = Linear::new(embed_dim, embed_dim, vb.pp("out_proj"))?;
+        let out_proj = Linear::xavier(embed_dim, embed_dim, true, vb.pp("out_proj"))?;
         Ok(Self {
             in_proj_weight,
             in_proj_bias,

@@ -208,7 +208,13 @@ impl LetrConfig {
                 self.layer1_num, self.num_stages
             ));
         }
-        check_transformer("", self.hidden_dim, self.nheads, self.dec_layers, self.dropout)?;
+        check_transformer(
+            "",
+            self.hidden_dim,
+            self.nheads,
+            self.dec_layers,
+            self.dropout,
+        )?;
         if self.num_queries == 0 {
             return bad("num_queries must be positive".into());
         }
@@ -250,7 +256,9 @@ fn check_transformer(prefix: &str, d: usize, heads: usize, dec: usize, p: f64) -
         )));
     }
     if dec == 0 {
-        return Err(LinedetError::Config(format!("{prefix}dec_layers must be at least 1")));
+        return Err(LinedetError::Config(format!(
+            "{prefix}dec_layers must be at least 1"
+        )));
     }
     if !(0.0..1.0).contains(&p) {
         return Err(LinedetError::Config(format!(
@@ -266,8 +274,8 @@ mod tests {
 
     #[test]
     fn missing_keys_take_reference_defaults_and_unknown_are_ignored() {
-        let cfg = LetrConfig::from_json_str(r#"{"hidden_dim": 64, "lr": 0.001, "epochs": 3}"#)
-            .unwrap();
+        let cfg =
+            LetrConfig::from_json_str(r#"{"hidden_dim": 64, "lr": 0.001, "epochs": 3}"#).unwrap();
         assert_eq!(cfg.hidden_dim, 64);
         assert_eq!(cfg.num_queries, 1000);
         assert_eq!(cfg.layer1_num, 3);

@@ -7,7 +7,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{DType, Module, Tensor, D};
+use candle_core::{Module, Tensor, D};
 use candle_nn::VarBuilder;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -54,6 +54,29 @@ impl Linear {
             weight: l.weight().clone(),
             bias,
         })
+    }
+
+    /// The layer as the reference's transformer initialises it: Xavier-uniform weight
+    /// (`Transformer._reset_parameters`), bias uniform in `+-1/sqrt(in)` (PyTorch's default) or
+    /// zero (`zero_bias`, as `MultiheadAttention.out_proj`).
+    pub fn xavier(in_dim: usize, out_dim: usize, zero_bias: bool, vb: VarBuilder) -> Result<Self> {
+        let bound = (6.0 / (in_dim + out_dim) as f64).sqrt();
+        let weight = vb.get_with_hints(
+            (out_dim, in_dim),
+            "weight",
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        let b = 1.0 / (in_dim as f64).sqrt();
+        let bias_init = if zero_bias {
+            candle_nn::Init::Const(0.0)
+        } else {
+            candle_nn::Init::Uniform { lo: -b, up: b }
+        };
+        let bias = vb.get_with_hints(out_dim, "bias", bias_init)?;
+        Ok(Self { weight, bias })
     }
 
     /// `[..., in]` -> `[..., out]`.
@@ -217,20 +240,11 @@ impl Mlp {
     }
 }
 
-/// Casts `x` to f32 if it is not already.
-pub(crate) fn to_f32(x: &Tensor) -> Result<Tensor> {
-    if x.dtype() == DType::F32 {
-        Ok(x.clone())
-    } else {
-        Ok(x.to_dtype(DType::F32)?)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::gradcheck::check_gradients;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
 
     #[test]
     fn layer_norm_matches_definition_and_has_gradients() {

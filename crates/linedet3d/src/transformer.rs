@@ -50,8 +50,8 @@ struct FeedForward {
 impl FeedForward {
     fn new(cfg: &TransformerConfig, rng: &DropoutRng, vb: &VarBuilder) -> Result<Self> {
         Ok(Self {
-            linear1: Linear::new(cfg.d_model, cfg.dim_feedforward, vb.pp("linear1"))?,
-            linear2: Linear::new(cfg.dim_feedforward, cfg.d_model, vb.pp("linear2"))?,
+            linear1: Linear::xavier(cfg.d_model, cfg.dim_feedforward, false, vb.pp("linear1"))?,
+            linear2: Linear::xavier(cfg.dim_feedforward, cfg.d_model, false, vb.pp("linear2"))?,
             dropout: Dropout::new(cfg.dropout, rng),
         })
     }
@@ -259,7 +259,7 @@ impl Transformer {
         self.d_model
     }
 
-    /// Runs encoder and decoder.
+    /// Runs encoder and decoder on image features.
     ///
     /// * `src`: projected features `[B, d, H, W]`; `pos`: their encoding `[B, d, H, W]`;
     /// * `mask`: `[B, H*W]` (1 = padded token, f32) or `None` for no padding;
@@ -277,8 +277,19 @@ impl Transformer {
         let tokens = |t: &Tensor| -> Result<Tensor> {
             Ok(t.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?)
         };
-        let src = tokens(src)?;
-        let pos = tokens(pos)?;
+        self.forward_tokens(&tokens(src)?, mask, query_pos, &tokens(pos)?, train)
+    }
+
+    /// As [`Transformer::forward`] on tokens: `src` and `pos` `[B, S, d]`, `mask` `[B, S]`.
+    pub fn forward_tokens(
+        &self,
+        src: &Tensor,
+        mask: Option<&Tensor>,
+        query_pos: &Tensor,
+        pos: &Tensor,
+        train: bool,
+    ) -> Result<TransformerOutput> {
+        let (b, _, d) = src.dims3()?;
         let query_pos = match query_pos.rank() {
             2 => query_pos.unsqueeze(0)?,
             3 => query_pos.clone(),
@@ -289,9 +300,9 @@ impl Transformer {
             }
         };
         let q = query_pos.dim(1)?;
-        let mut memory = src;
+        let mut memory = src.clone();
         for layer in &self.encoder_layers {
-            memory = layer.forward(&memory, mask, Some(&pos), train)?;
+            memory = layer.forward(&memory, mask, Some(pos), train)?;
         }
         if let Some(norm) = &self.encoder_norm {
             memory = norm.forward(&memory)?;
@@ -299,7 +310,7 @@ impl Transformer {
         let mut out = Tensor::zeros((b, q, d), memory.dtype(), memory.device())?;
         let mut hs = Vec::with_capacity(self.decoder_layers.len());
         for layer in &self.decoder_layers {
-            out = layer.forward(&out, &memory, mask, Some(&pos), Some(&query_pos), train)?;
+            out = layer.forward(&out, &memory, mask, Some(pos), Some(&query_pos), train)?;
             hs.push(self.decoder_norm.forward(&out)?);
         }
         Ok(TransformerOutput { hs, memory })
