@@ -23,8 +23,8 @@ pub mod robust;
 
 pub use error::GeomError;
 pub use paper::{
-    merge_closest, plane_normal_svd, pose_from_segments, top_k_by_score, COLLINEAR_RATIO,
-    MERGED_POINTS, MIN_SEGMENT_LENGTH_MM, PAPER_SEGMENTS, PARALLEL_RATIO,
+    merge_closest, plane_normal_svd, pose_from_segments, reference_length_mm, top_k_by_score,
+    COLLINEAR_RATIO, MERGED_POINTS, MIN_SEGMENT_LENGTH_MM, PAPER_SEGMENTS, PARALLEL_RATIO,
 };
 pub use pose::{Pose, RIGIDITY_TOLERANCE};
 pub use robust::{BinDimensions, RobustConfig, RobustFit};

@@ -53,7 +53,18 @@ fn argsort_stable(lengths: &[f64]) -> Vec<usize> {
     idx
 }
 
-/// Euclidean distance computed as numpy's `np.linalg.norm(a - b)`: `sqrt((dx² + dy²) + dz²)`.
+/// Segment length as the reference computes it, `np.linalg.norm(p1 - p2)` of a 1-D vector, which
+/// numpy evaluates as `sqrt(dot(d, d))`; the BLAS `ddot` of 3 values rounds as
+/// `fma(dz, dz, fma(dy, dy, dx * dx))` (checked against numpy on 20 000 random vectors). The
+/// exact rounding matters: the two long sides of an exact rectangle often tie, and the order of
+/// a tie decides the sign of the x axis.
+pub fn reference_length_mm(s: &Segment3) -> f64 {
+    let d = s.p1 - s.p2;
+    d.z.mul_add(d.z, d.y.mul_add(d.y, d.x * d.x)).sqrt()
+}
+
+/// Distance as numpy's `np.linalg.norm(arr[:, None] - arr, axis=2)` computes it (a sum
+/// reduction, no BLAS): `sqrt((dx² + dy²) + dz²)`.
 fn numpy_distance(a: &Point3<f64>, b: &Point3<f64>) -> f64 {
     let d = a - b;
     (d.x * d.x + d.y * d.y + d.z * d.z).sqrt()
@@ -219,7 +230,7 @@ pub fn pose_from_segments(
     let mut kept: Vec<Segment3> = Vec::with_capacity(keep.len());
     for &i in &keep {
         let s = segments[i];
-        let len = s.length_mm();
+        let len = reference_length_mm(&s);
         if len < MIN_SEGMENT_LENGTH_MM {
             return Err(GeomError::ZeroLengthSegment {
                 index: i,
@@ -237,7 +248,7 @@ pub fn pose_from_segments(
         z = -z;
     }
 
-    let lengths: Vec<f64> = kept.iter().map(Segment3::length_mm).collect();
+    let lengths: Vec<f64> = kept.iter().map(reference_length_mm).collect();
     let order = argsort_stable(&lengths);
     let (Some(&a), Some(&b)) = (order.get(order.len().wrapping_sub(2)), order.last()) else {
         return Err(GeomError::TooFewSegments {
