@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::bin_model::{BinModel, PUBLISHED_BIN_DIMS_MM};
-use crate::generator::{render_view, sample_scene, SynthConfig};
+use crate::generator::{render_view, sample_scene, SynthConfig, SynthSample};
 use crate::preview::{preview_rgb, write_png};
 use crate::render::{PixelGrid, ScanStats};
 use crate::rng::derive_seed;
@@ -285,6 +285,23 @@ fn merge(a: ScanStats, b: ScanStats) -> ScanStats {
         valid: a.valid + b.valid,
         bin_hits: a.bin_hits + b.bin_hits,
     }
+}
+
+/// Renders view `view` of a planned scene exactly as [`write_dataset`] does (`None` for a
+/// given-up view).
+pub fn render_planned(
+    spec: &DatasetSpec,
+    planned: &PlannedScene,
+    view: u32,
+) -> Result<Option<SynthSample>, SynthError> {
+    let grid = PixelGrid::full(&spec.config.intrinsics);
+    render_view(
+        &planned.scene,
+        &spec.config,
+        &grid,
+        derive_seed(planned.views_seed, &[view as u64]),
+        false,
+    )
 }
 
 fn write_one(

@@ -28,7 +28,6 @@ pub mod preview;
 pub mod primitives;
 pub mod raycast;
 pub mod render;
-pub mod resize;
 pub mod rng;
 pub mod scene;
 pub mod sensor;

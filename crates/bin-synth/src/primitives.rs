@@ -27,7 +27,7 @@ pub struct Frame {
 
 impl Frame {
     #[inline]
-    fn to_local_point(&self, p: V3) -> V3 {
+    fn local_point(&self, p: V3) -> V3 {
         let q = sub(p, self.origin);
         [
             dot(q, self.axes[0]),
@@ -37,7 +37,7 @@ impl Frame {
     }
 
     #[inline]
-    fn to_local_dir(&self, d: V3) -> V3 {
+    fn local_dir(&self, d: V3) -> V3 {
         [
             dot(d, self.axes[0]),
             dot(d, self.axes[1]),
@@ -46,7 +46,7 @@ impl Frame {
     }
 
     #[inline]
-    fn to_camera_dir(&self, d: V3) -> V3 {
+    fn camera_dir(&self, d: V3) -> V3 {
         let a = self.axes;
         [
             a[0][0] * d[0] + a[1][0] * d[1] + a[2][0] * d[2],
@@ -56,8 +56,8 @@ impl Frame {
     }
 
     /// Maps a local point to the camera frame.
-    pub fn to_camera_point(&self, p: V3) -> V3 {
-        let d = self.to_camera_dir(p);
+    pub fn camera_point(&self, p: V3) -> V3 {
+        let d = self.camera_dir(p);
         [
             d[0] + self.origin[0],
             d[1] + self.origin[1],
@@ -107,8 +107,8 @@ impl Primitive {
     /// The nearest hit with `t_min < t < t_max`, if any.
     #[inline]
     pub fn intersect(&self, o: V3, d: V3, t_min: f32, t_max: f32) -> Option<Hit> {
-        let lo = self.frame.to_local_point(o);
-        let ld = self.frame.to_local_dir(d);
+        let lo = self.frame.local_point(o);
+        let ld = self.frame.local_dir(d);
         let (t, n_local) = match self.shape {
             Shape::Cuboid { half_mm } => intersect_cuboid(lo, ld, half_mm, t_min, t_max)?,
             Shape::Cylinder {
@@ -128,7 +128,7 @@ impl Primitive {
         };
         Some(Hit {
             t,
-            normal: self.frame.to_camera_dir(n_local),
+            normal: self.frame.camera_dir(n_local),
         })
     }
 
@@ -147,7 +147,7 @@ impl Primitive {
             let s = |bit: usize| if i & bit != 0 { 1.0 } else { -1.0 };
             *c = self
                 .frame
-                .to_camera_point([s(1) * h[0], s(2) * h[1], s(4) * h[2]]);
+                .camera_point([s(1) * h[0], s(2) * h[1], s(4) * h[2]]);
         }
         Some(out)
     }

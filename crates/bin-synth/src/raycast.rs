@@ -347,6 +347,6 @@ mod tests {
         assert!(!tracer.lit_by_projector(q, [0.0, 0.0, -1.0], 0));
         assert!(tracer.lit_by_projector([80.0, 0.0, 900.0], [0.0, 0.0, -1.0], 0));
         // A face turned away from the projector is dark.
-        assert!(!tracer.lit_by_projector([80.0, 0.0, 900.0], [-1.0, 0.0, 0.0], 0));
+        assert!(!tracer.lit_by_projector([80.0, 0.0, 900.0], [1.0, 0.0, 0.0], 0));
     }
 }

@@ -12,6 +12,7 @@ use crate::raycast::{Tracer, View};
 use crate::rng::PixelRng;
 use crate::scene::Scene;
 use crate::sensor::{SensorParams, GRAZING_RAMP_DEG, JUMP_ABSOLUTE_MM, JUMP_RELATIVE};
+use crate::SynthError;
 
 /// Samples taken along each top edge when measuring how much of the rim is in view.
 const RIM_SAMPLES_PER_EDGE: usize = 64;
@@ -224,20 +225,32 @@ impl PixelGrid {
 
     /// The pixels the reference loader keeps when it resizes the working image to
     /// `out_width` x `out_height` (aspect ratio kept, OpenCV `INTER_NEAREST_EXACT`, zero padding
-    /// centred), so rendering only those gives the loader's input directly.
-    pub fn loader_resize(intr: &Intrinsics, out_width: u32, out_height: u32) -> Self {
-        let (w, h) = (intr.width, intr.height);
-        let (rw, rh) = crate::resize::kept_aspect_size(w, h, out_width, out_height);
-        let cols = crate::resize::nearest_exact_indices(w, rw);
-        let rows = crate::resize::nearest_exact_indices(h, rh);
-        Self {
+    /// centred; `bin_cloud::resize`), so rendering only those gives the loader's input directly.
+    pub fn loader_resize(
+        intr: &Intrinsics,
+        out_width: u32,
+        out_height: u32,
+    ) -> Result<Self, SynthError> {
+        let g = bin_cloud::resize::fit_geometry(
+            intr.width as usize,
+            intr.height as usize,
+            out_width as usize,
+            out_height as usize,
+        )?;
+        let idx = |src: u32, dst: usize| -> Vec<u32> {
+            bin_cloud::resize::nearest_exact_indices(src as usize, dst)
+                .into_iter()
+                .map(|i| i as u32)
+                .collect()
+        };
+        Ok(Self {
             width: out_width as usize,
             height: out_height as usize,
-            left: ((out_width - rw.min(out_width)) / 2) as usize,
-            top: ((out_height - rh.min(out_height)) / 2) as usize,
-            cols,
-            rows,
-        }
+            left: g.pad_left,
+            top: g.pad_top,
+            cols: idx(intr.width, g.resized_width),
+            rows: idx(intr.height, g.resized_height),
+        })
     }
 }
 
@@ -544,7 +557,8 @@ impl PreparedView {
             }
             st
         };
-        let block = &mut points[grid.top * grid.width..];
+        let skip = (grid.top * grid.width).min(points.len());
+        let block = points.get_mut(skip..).unwrap_or(&mut []);
         let stats2 = if parallel {
             block
                 .par_chunks_mut(grid.width.max(1))

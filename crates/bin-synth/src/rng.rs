@@ -18,7 +18,7 @@ pub fn splitmix64(mut x: u64) -> u64 {
 pub fn derive_seed(parent: u64, parts: &[u64]) -> u64 {
     parts
         .iter()
-        .fold(splitmix64(parent ^ 0x5EED_0F_B1A5), |acc, &p| {
+        .fold(splitmix64(parent ^ 0x005E_ED0F_B1A5), |acc, &p| {
             splitmix64(acc ^ splitmix64(p))
         })
 }

@@ -10,12 +10,10 @@
 
 use std::sync::mpsc::{sync_channel, Receiver};
 
-use bin_cloud::StructuredCloud;
 use serde::{Deserialize, Serialize};
 
 use crate::generator::{render_view, sample_scene, SynthConfig, SynthSample};
 use crate::render::PixelGrid;
-use crate::resize::loader_resize_points;
 use crate::rng::derive_seed;
 use crate::SynthError;
 
@@ -78,7 +76,7 @@ impl SynthStream {
         let intr = &cfg.synth.intrinsics;
         let grid = match cfg.mode {
             StreamMode::LoaderPixels => {
-                PixelGrid::loader_resize(intr, cfg.output_width, cfg.output_height)
+                PixelGrid::loader_resize(intr, cfg.output_width, cfg.output_height)?
             }
             StreamMode::RenderThenResize => PixelGrid::full(intr),
         };
@@ -115,22 +113,12 @@ impl SynthStream {
             return Ok(None);
         };
         if self.cfg.mode == StreamMode::RenderThenResize {
-            let intr = &self.cfg.synth.intrinsics;
-            let out = loader_resize_points(
-                s.cloud.points(),
-                intr.width,
-                intr.height,
-                self.cfg.output_width,
-                self.cfg.output_height,
-            )
-            .ok_or_else(|| {
-                SynthError::Config("rendered cloud does not match the working size".into())
-            })?;
-            s.cloud = StructuredCloud::new(
+            let (cloud, _) = bin_cloud::resize::fit_to_input(
+                &s.cloud,
                 self.cfg.output_width as usize,
                 self.cfg.output_height as usize,
-                out,
             )?;
+            s.cloud = cloud;
         }
         Ok(Some(s))
     }
