@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use bin_synth::{write_dataset, DatasetSpec, SynthConfig};
+use bin_synth::{write_dataset, DatasetSpec, ExrCompression, SynthConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `cargo xtask synth`.
@@ -34,6 +34,21 @@ pub struct SynthArgs {
     /// Also write previews/<scene>/scan_NNN.png (depth colour map + ground-truth edges).
     #[arg(long)]
     pub previews: bool,
+    /// EXR compression: rle (default; lossless, fast), zip16 (what OpenCV writes), zip1, piz,
+    /// none.
+    #[arg(long, default_value = "rle")]
+    pub exr_compression: String,
+}
+
+fn parse_compression(s: &str) -> anyhow::Result<ExrCompression> {
+    Ok(match s.to_ascii_lowercase().as_str() {
+        "none" => ExrCompression::None,
+        "rle" => ExrCompression::Rle,
+        "zip1" | "zips" => ExrCompression::Zip1,
+        "zip16" | "zip" => ExrCompression::Zip16,
+        "piz" => ExrCompression::Piz,
+        other => bail!("--exr-compression {other:?}: expected none, rle, zip1, zip16 or piz"),
+    })
 }
 
 fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
@@ -66,6 +81,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
         seed: args.seed,
         config: SynthConfig::for_size(w, h),
         previews: args.previews,
+        exr_compression: parse_compression(&args.exr_compression)?,
     };
     let total = (args.scenes + args.val_scenes + args.test_scenes) as u64 * args.views as u64;
     let bar = ProgressBar::new(total);

@@ -73,6 +73,7 @@ fn bench_dataset(c: &mut Criterion) {
                 seed,
                 config: SynthConfig::default(),
                 previews: false,
+                exr_compression: bin_synth::dataset::DEFAULT_EXR_COMPRESSION,
             };
             write_dataset(&spec, &|| {}).unwrap()
         })

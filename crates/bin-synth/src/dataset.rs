@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use bin_cloud::dataset::{write_dataset_json, write_lines_txt, DatasetEntry, DatasetJson};
-use bin_cloud::exr::{write_exr, ExrWriteOptions};
+use bin_cloud::exr::{write_exr, ExrCompression, ExrWriteOptions};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -30,6 +30,9 @@ use crate::SynthError;
 
 /// Name of the line-annotation folder under ROOT (the reference's `LINES_DIR`).
 pub const LINES_DIR_NAME: &str = "lines";
+/// EXR compression of written scans unless asked otherwise.
+pub const DEFAULT_EXR_COMPRESSION: ExrCompression = ExrCompression::Rle;
+
 /// Name of the preview folder under ROOT.
 pub const PREVIEWS_DIR_NAME: &str = "previews";
 
@@ -52,6 +55,10 @@ pub struct DatasetSpec {
     pub config: SynthConfig,
     /// Also write preview PNGs.
     pub previews: bool,
+    /// Compression of the EXR files. [`DEFAULT_EXR_COMPRESSION`] (RLE) is lossless and about
+    /// 6x faster to write than OpenCV's default ZIP, which saves only ~10% on noisy float32
+    /// points; every OpenEXR reader (OpenCV included) reads both.
+    pub exr_compression: ExrCompression,
 }
 
 /// Counts of one split.
@@ -319,7 +326,11 @@ fn write_one(
     };
     let name = format!("scan_{view:03}_positions.exr");
     let path = spec.root.join("scans").join(&planned.dir).join(&name);
-    write_exr(&path, &sample.cloud, &ExrWriteOptions::default())?;
+    let opts = ExrWriteOptions {
+        compression: spec.exr_compression,
+        ..Default::default()
+    };
+    write_exr(&path, &sample.cloud, &opts)?;
     if spec.previews {
         let rgb = preview_rgb(
             sample.cloud.points(),

@@ -33,6 +33,7 @@ pub mod scene;
 pub mod sensor;
 pub mod stream;
 
+pub use bin_cloud::ExrCompression;
 pub use bin_model::BinModel;
 pub use camera::Intrinsics;
 pub use dataset::{write_dataset, DatasetReport, DatasetSpec};

@@ -364,6 +364,7 @@ fn out_of_view_bins_are_not_samples() {
         seed: 5,
         config,
         previews: false,
+        exr_compression: bin_synth::dataset::DEFAULT_EXR_COMPRESSION,
     };
     let report = write_dataset(&spec, &|| {}).unwrap();
     assert!(report.train.skipped > 0, "{report:?}");
@@ -386,6 +387,7 @@ fn tiny_spec(root: &std::path::Path, seed: u64) -> DatasetSpec {
         seed,
         config: small_config(64, 48),
         previews: true,
+        exr_compression: bin_cloud::ExrCompression::Zip16,
     }
 }
 
