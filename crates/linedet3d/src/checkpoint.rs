@@ -316,6 +316,29 @@ pub fn save_safetensors(varmap: &VarMap, path: &Path) -> Result<()> {
         .map_err(|e| ckpt_err(path, format!("writing safetensors: {e}")))
 }
 
+/// Writes every variable of `varmap` under the names the reference's `state_dict()` has: for
+/// a stage-2 model the reference also registers the coarse backbone as `backbone.*` (an alias
+/// of `letr.backbone.*`), so those tensors are written under both names and the file loads
+/// into the reference with `strict=True`.
+pub fn save_reference_state_dict(varmap: &VarMap, stage: u8, path: &Path) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| LinedetError::Config("variable map lock poisoned".into()))?;
+    let mut out: HashMap<String, Tensor> = HashMap::with_capacity(data.len());
+    for (name, var) in data.iter() {
+        let t = var.as_detached_tensor();
+        if stage == 2 {
+            if let Some(rest) = name.strip_prefix("letr.backbone.") {
+                out.insert(format!("backbone.{rest}"), t.clone());
+            }
+        }
+        out.insert(name.clone(), t);
+    }
+    candle_core::safetensors::save(&out, path)
+        .map_err(|e| ckpt_err(path, format!("writing safetensors: {e}")))
+}
+
 /// What a strict load found wrong.
 #[derive(Debug, Default)]
 struct Problems {

@@ -95,7 +95,8 @@ impl Detector {
 
 /// Trainable variables of a model built on a [`VarMap`], in the reference's two optimiser
 /// groups (`backbone` at `lr_backbone`, the rest at `lr`). Frozen batch-norm tensors, frozen
-/// backbone stages and, with `layer1_frozen` in stage 2, the whole coarse model are left out.
+/// backbone stages, the coarse heads in stage 2 (unused there) and, with `layer1_frozen` in
+/// stage 2, the whole coarse model are left out.
 #[derive(Debug, Clone, Default)]
 pub struct ParamGroups {
     /// Backbone variables that train (key names containing `backbone`).
@@ -134,7 +135,11 @@ pub fn param_groups(varmap: &VarMap, cfg: &LetrConfig, stage: u8) -> Result<Para
         let var = &data[name];
         let local = match name.strip_prefix("letr.") {
             Some(rest) if stage == 2 => {
-                if cfg.layer1_frozen {
+                // The coarse heads are in the state dict but unused by the fine stage.
+                if cfg.layer1_frozen
+                    || rest.starts_with("class_embed.")
+                    || rest.starts_with("lines_embed.")
+                {
                     continue;
                 }
                 rest
@@ -159,4 +164,158 @@ pub fn param_groups(varmap: &VarMap, cfg: &LetrConfig, stage: u8) -> Result<Para
         }
     }
     Ok(groups)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+
+    fn tiny() -> LetrConfig {
+        LetrConfig {
+            backbone_width: 4,
+            hidden_dim: 8,
+            nheads: 2,
+            dim_feedforward: 16,
+            num_queries: 3,
+            second_hidden_dim: 8,
+            second_nheads: 2,
+            second_dim_feedforward: 16,
+            enc_layers: 1,
+            second_enc_layers: 1,
+            ..LetrConfig::cpu()
+        }
+    }
+
+    fn loss(out: &LetrOutput) -> Tensor {
+        let mut total = (out.pred_logits.sqr().unwrap().mean_all().unwrap()
+            + out.pred_lines.sqr().unwrap().mean_all().unwrap())
+        .unwrap();
+        for a in &out.aux {
+            let t = (a.pred_logits.sum_all().unwrap() + a.pred_lines.sum_all().unwrap()).unwrap();
+            total = (total + t).unwrap();
+        }
+        total
+    }
+
+    #[test]
+    fn every_trainable_variable_gets_a_gradient() {
+        for stage in [1u8, 2] {
+            let cfg = tiny();
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+            let model = Detector::new(&cfg, stage, &DropoutRng::new(5), vb).unwrap();
+            // Zero-initialised attention biases make the first decoder layer's norm1 see a
+            // zero input (no gradient for its weight, as in DETR); give them values.
+            for (name, var) in vm.data().lock().unwrap().iter() {
+                if name.ends_with("in_proj_bias") || name.ends_with("out_proj.bias") {
+                    let t = Tensor::randn(0f32, 0.5, var.shape(), var.device()).unwrap();
+                    var.set(&t).unwrap();
+                }
+            }
+            let x = Tensor::randn(0f32, 1.0, (2, 3, 48, 64), &Device::Cpu).unwrap();
+            let out = model.forward(&x, true).unwrap();
+            assert_eq!(out.pred_logits.dims(), &[2, 3, 2]);
+            assert_eq!(out.pred_lines.dims(), &[2, 3, 6]);
+            assert_eq!(out.aux.len(), 1);
+            let grads = loss(&out).backward().unwrap();
+            let groups = param_groups(&vm, &cfg, stage).unwrap();
+            assert!(!groups.backbone.is_empty() && !groups.rest.is_empty());
+            for (name, var) in groups.backbone.iter().chain(&groups.rest) {
+                let g = grads.get(var.as_tensor());
+                let g = g.unwrap_or_else(|| panic!("stage {stage}: {name} has no gradient"));
+                let norm = g
+                    .abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(norm > 0.0, "stage {stage}: {name} has a zero gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn param_groups_leave_out_frozen_parts() {
+        let mut cfg = tiny();
+        cfg.layer1_frozen = true;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let _ = Detector::new(&cfg, 2, &DropoutRng::new(5), vb).unwrap();
+        let g = param_groups(&vm, &cfg, 2).unwrap();
+        let all: Vec<&String> = g.backbone.iter().chain(&g.rest).map(|(n, _)| n).collect();
+        assert!(all.iter().all(|n| !n.starts_with("letr.")));
+        assert!(g.backbone.is_empty());
+        assert!(all.iter().any(|n| *n == "transformer.decoder.norm.weight"));
+        cfg.layer1_frozen = false;
+        let g = param_groups(&vm, &cfg, 2).unwrap();
+        let bb: Vec<&String> = g.backbone.iter().map(|(n, _)| n).collect();
+        assert!(bb
+            .iter()
+            .all(|n| !n.contains("bn") && !n.contains("downsample.1")));
+        assert!(bb
+            .iter()
+            .all(|n| !n.contains("body.conv1") && !n.contains("body.layer1.")));
+        assert!(bb.iter().any(|n| n.contains("body.layer2.0.conv1.weight")));
+    }
+
+    #[test]
+    fn frozen_coarse_model_gets_no_gradient_and_inference_is_deterministic() {
+        let mut cfg = tiny();
+        cfg.layer1_frozen = true;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let model = Detector::new(&cfg, 2, &DropoutRng::new(5), vb).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 40, 56), &Device::Cpu).unwrap();
+        let grads = loss(&model.forward(&x, true).unwrap()).backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            if name.starts_with("letr.") {
+                assert!(
+                    grads.get(var.as_tensor()).is_none(),
+                    "{name} got a gradient"
+                );
+            }
+        }
+        drop(data);
+        let a = model.infer(&x).unwrap();
+        let b = model.infer(&x).unwrap();
+        let d = (a.pred_lines - b.pred_lines)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(a.pred_logits.dims(), &[1, 3, 2]);
+        assert!(model
+            .forward(
+                &Tensor::zeros((1, 4, 8, 8), DType::F32, &Device::Cpu).unwrap(),
+                false
+            )
+            .is_err());
+    }
+
+    #[test]
+    fn reference_state_dict_round_trips_through_load() {
+        let cfg = tiny();
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let trained = Detector::new(&cfg, 2, &DropoutRng::new(5), vb).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("stage2.safetensors");
+        crate::checkpoint::save_reference_state_dict(&vm, 2, &path).unwrap();
+        let (loaded, report) = Detector::load(&cfg, 2, &path, &Device::Cpu).unwrap();
+        assert!(!report.unexpected.is_empty());
+        assert!(report
+            .unexpected
+            .iter()
+            .all(|k| k.starts_with("backbone.0.body.")));
+        let x = Tensor::randn(0f32, 1.0, (1, 3, 40, 56), &Device::Cpu).unwrap();
+        let a = trained.infer(&x).unwrap().pred_lines;
+        let b = loaded.infer(&x).unwrap().pred_lines;
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+    }
 }

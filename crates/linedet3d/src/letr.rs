@@ -301,3 +301,46 @@ impl Letr {
         self.heads.forward(&hs)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gradcheck::check_gradients;
+    use candle_core::{DType, Var};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn heads_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F64, &dev);
+        let heads = Heads::new(4, true, &vb).unwrap();
+        let hs: Vec<Var> = (0..2)
+            .map(|_| Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, 4), &dev).unwrap()).unwrap())
+            .collect();
+        let mut vars = hs.clone();
+        vars.extend(vm.all_vars());
+        check_gradients(&vars, || {
+            let ts: Vec<Tensor> = hs.iter().map(|v| v.as_tensor().clone()).collect();
+            let out = heads.forward(&ts)?;
+            let aux = &out.aux[0];
+            Ok(Tensor::cat(
+                &[
+                    out.pred_logits.flatten_all()?,
+                    out.pred_lines.flatten_all()?,
+                    aux.pred_logits.flatten_all()?,
+                    aux.pred_lines.flatten_all()?,
+                ],
+                0,
+            )?)
+        });
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        for key in [
+            "class_embed.weight",
+            "lines_embed.layers.2.bias",
+            "lines_embed.layers.0.weight",
+        ] {
+            assert!(names.iter().any(|n| n == key), "missing {key} in {names:?}");
+        }
+    }
+}

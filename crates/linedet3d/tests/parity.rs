@@ -13,8 +13,13 @@ use linedet3d::{Detector, DropoutRng, ImageMask, LetrConfig, LetrOutput};
 /// Largest allowed `max |ours - torch| / max |torch|` per tensor.
 const REL_TOL: f32 = 1e-4;
 
+/// The committed fixtures, or the directory in `LINEDET3D_PARITY_DIR` (e.g. the full-width
+/// ResNet-50 written by `make_parity.py DIR --width 64`).
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/linedet3d")
+    match std::env::var_os("LINEDET3D_PARITY_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/linedet3d"),
+    }
 }
 
 fn io() -> HashMap<String, Tensor> {
