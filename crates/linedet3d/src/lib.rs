@@ -1,1 +1,3 @@
 //! linedet3d (work in progress).
+pub mod backbone;
+pub mod ops;

@@ -1,0 +1,2 @@
+#![allow(clippy::unwrap_used, missing_docs)]
+fn main() {}

@@ -1,0 +1,473 @@
+//! ResNet-18/-34/-50 backbone with frozen batch norm, as DETR's `Backbone` (torchvision's
+//! ResNet with `FrozenBatchNorm2d`, "Deep Residual Learning for Image Recognition", He et al.
+//! 2016; ResNet-50 as torchvision's v1.5, stride on the 3x3 convolution).
+//!
+//! Variable names are torchvision's state-dict keys below the prefix the caller gives
+//! (`backbone.0.body` in a DETR/LETR checkpoint): `conv1.weight`, `bn1.{weight, bias,
+//! running_mean, running_var}`, `layer1.0.conv1.weight`, `layer1.0.downsample.0.weight`,
+//! `layer1.0.downsample.1.*`, ... (no `fc`). The batch-norm tensors are loaded but never
+//! trained; each frozen batch norm is applied as a per-channel affine fused into the
+//! convolution before it (see [`crate::ops::conv2d_fused`]).
+
+use candle_core::{bail, DType, Result, Tensor, D};
+use candle_nn::{init, Init, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::ops::{conv2d_fused, max_pool2d_3x3_s2_p1, ConvEpilogue};
+
+/// The frozen batch norm's epsilon (DETR's `FrozenBatchNorm2d`).
+pub const FROZEN_BN_EPS: f32 = 1e-5;
+
+/// Output stride of each stage relative to the input (`layer1` .. `layer4`).
+const STAGE_STRIDES: [usize; 4] = [4, 8, 16, 32];
+
+/// Which ResNet.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ResNetKind {
+    /// Basic blocks, [2, 2, 2, 2].
+    #[serde(rename = "resnet18")]
+    ResNet18,
+    /// Basic blocks, [3, 4, 6, 3].
+    #[serde(rename = "resnet34")]
+    ResNet34,
+    /// Bottleneck blocks (expansion 4), [3, 4, 6, 3].
+    #[serde(rename = "resnet50")]
+    ResNet50,
+}
+
+impl ResNetKind {
+    /// Parses the reference's `--backbone` names (`resnet18`, `resnet34`, `resnet50`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "resnet18" => Some(Self::ResNet18),
+            "resnet34" => Some(Self::ResNet34),
+            "resnet50" => Some(Self::ResNet50),
+            _ => None,
+        }
+    }
+
+    /// The reference's name of this network.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::ResNet18 => "resnet18",
+            Self::ResNet34 => "resnet34",
+            Self::ResNet50 => "resnet50",
+        }
+    }
+
+    /// Residual blocks per stage.
+    pub fn blocks_per_stage(self) -> [usize; 4] {
+        match self {
+            Self::ResNet18 => [2, 2, 2, 2],
+            Self::ResNet34 | Self::ResNet50 => [3, 4, 6, 3],
+        }
+    }
+
+    /// Output channels of a block relative to its `planes` (1 basic, 4 bottleneck).
+    pub fn expansion(self) -> usize {
+        match self {
+            Self::ResNet18 | Self::ResNet34 => 1,
+            Self::ResNet50 => 4,
+        }
+    }
+}
+
+/// Backbone configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BackboneConfig {
+    /// Which ResNet.
+    pub kind: ResNetKind,
+    /// Channels of the stem and of `layer1`'s `planes` (64 in torchvision; 16 or 32 for the
+    /// CPU presets). Stage `i` (1-based) has `base_width * 2^(i-1) * expansion` channels.
+    pub base_width: usize,
+    /// Stages kept, 1..=4 (`layer1` .. `layerN`); the rest are not built.
+    pub num_stages: usize,
+    /// First trained stage: the stem (stage 0) and stages `1..train_from_stage` are frozen.
+    /// 2 is DETR's choice (`layer2`-`layer4` trained); 0 trains everything; a value above
+    /// `num_stages` freezes the whole backbone.
+    pub train_from_stage: usize,
+}
+
+impl BackboneConfig {
+    /// torchvision's network of this kind: width 64, four stages, DETR's freezing.
+    pub fn standard(kind: ResNetKind) -> Self {
+        Self {
+            kind,
+            base_width: 64,
+            num_stages: 4,
+            train_from_stage: 2,
+        }
+    }
+
+    /// Checks the ranges.
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=4).contains(&self.num_stages) {
+            bail!(
+                "backbone: num_stages must be 1..=4, got {}",
+                self.num_stages
+            );
+        }
+        if self.base_width == 0 {
+            bail!("backbone: base_width must be positive");
+        }
+        Ok(())
+    }
+
+    /// Channels of each kept stage's output.
+    pub fn stage_channels(&self) -> Vec<usize> {
+        (0..self.num_stages)
+            .map(|i| (self.base_width << i) * self.kind.expansion())
+            .collect()
+    }
+
+    /// Output stride of each kept stage (4, 8, 16, 32).
+    pub fn stage_strides(&self) -> Vec<usize> {
+        STAGE_STRIDES
+            .iter()
+            .take(self.num_stages)
+            .copied()
+            .collect()
+    }
+}
+
+/// DETR's `FrozenBatchNorm2d`: `y = x * scale + shift`, `scale = w / sqrt(rv + eps)`,
+/// `shift = b - rm * scale`. The four `[C]` tensors are buffers: loaded, never trained.
+#[derive(Clone, Debug)]
+struct FrozenBatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Tensor,
+    running_var: Tensor,
+}
+
+impl FrozenBatchNorm {
+    fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+        let get = |name: &str, value: f64| -> Result<Tensor> {
+            Ok(vb
+                .get_with_hints(channels, name, Init::Const(value))?
+                .detach())
+        };
+        Ok(Self {
+            weight: get("weight", 1.0)?,
+            bias: get("bias", 0.0)?,
+            running_mean: get("running_mean", 0.0)?,
+            running_var: get("running_var", 1.0)?,
+        })
+    }
+
+    /// `(scale, shift)` per channel, read from the current buffer values.
+    fn scale_shift(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+        // Computed in f32 as DETR does (also for f64 networks: these are constants).
+        let v = |t: &Tensor| t.to_dtype(DType::F32)?.to_vec1::<f32>();
+        let (w, b, rm, rv) = (
+            v(&self.weight)?,
+            v(&self.bias)?,
+            v(&self.running_mean)?,
+            v(&self.running_var)?,
+        );
+        let scale: Vec<f32> = w
+            .iter()
+            .zip(&rv)
+            .map(|(w, rv)| w * (rv + FROZEN_BN_EPS).sqrt().recip())
+            .collect();
+        let shift = b
+            .iter()
+            .zip(&rm)
+            .zip(&scale)
+            .map(|((b, rm), s)| b - rm * s)
+            .collect();
+        Ok((scale, shift))
+    }
+}
+
+/// A bias-free convolution followed by a frozen batch norm, run as one fused op.
+#[derive(Clone, Debug)]
+struct ConvBn {
+    /// `[Cout, Cin, k, k]`; a variable when trained, detached when frozen.
+    weight: Tensor,
+    bn: FrozenBatchNorm,
+    stride: usize,
+    padding: usize,
+}
+
+/// torchvision's ResNet initialisation: Kaiming normal, fan-out, ReLU gain.
+const CONV_INIT: Init = Init::Kaiming {
+    dist: init::NormalOrUniform::Normal,
+    fan: init::FanInOut::FanOut,
+    non_linearity: init::NonLinearity::ReLU,
+};
+
+impl ConvBn {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        trainable: bool,
+        conv_vb: VarBuilder,
+        bn_vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = conv_vb.get_with_hints((c_out, c_in, kernel, kernel), "weight", CONV_INIT)?;
+        let weight = if trainable { weight } else { weight.detach() };
+        Ok(Self {
+            weight,
+            bn: FrozenBatchNorm::new(c_out, bn_vb)?,
+            stride,
+            padding: kernel / 2,
+        })
+    }
+
+    /// `act(bn(conv(x)) + residual)`; `train == false` detaches the weight (no graph).
+    fn forward(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+        train: bool,
+    ) -> Result<Tensor> {
+        let (scale, shift) = self.bn.scale_shift()?;
+        let epi = ConvEpilogue {
+            scale: Some(scale),
+            shift: Some(shift),
+            relu,
+        };
+        let detached;
+        let w = if train {
+            &self.weight
+        } else {
+            detached = self.weight.detach();
+            &detached
+        };
+        conv2d_fused(x, w, residual, self.stride, self.padding, &epi)
+    }
+
+    fn is_trainable(&self) -> bool {
+        self.weight.is_variable()
+    }
+}
+
+/// One residual block (torchvision's `BasicBlock` or `Bottleneck`).
+#[derive(Clone, Debug)]
+enum Block {
+    /// 3x3 (stride) -> 3x3, identity or 1x1 downsample.
+    Basic {
+        conv1: ConvBn,
+        conv2: ConvBn,
+        downsample: Option<ConvBn>,
+    },
+    /// 1x1 -> 3x3 (stride) -> 1x1 (x4 channels), identity or 1x1 downsample.
+    Bottleneck {
+        conv1: ConvBn,
+        conv2: ConvBn,
+        conv3: ConvBn,
+        downsample: Option<ConvBn>,
+    },
+}
+
+impl Block {
+    fn new(
+        kind: ResNetKind,
+        c_in: usize,
+        planes: usize,
+        stride: usize,
+        trainable: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let c_out = planes * kind.expansion();
+        let downsample = if stride != 1 || c_in != c_out {
+            let ds = vb.pp("downsample");
+            Some(ConvBn::new(
+                c_in,
+                c_out,
+                1,
+                stride,
+                trainable,
+                ds.pp("0"),
+                ds.pp("1"),
+            )?)
+        } else {
+            None
+        };
+        let cb = |name: usize, ci: usize, co: usize, k: usize, s: usize| {
+            ConvBn::new(
+                ci,
+                co,
+                k,
+                s,
+                trainable,
+                vb.pp(format!("conv{name}")),
+                vb.pp(format!("bn{name}")),
+            )
+        };
+        Ok(match kind {
+            ResNetKind::ResNet18 | ResNetKind::ResNet34 => Block::Basic {
+                conv1: cb(1, c_in, planes, 3, stride)?,
+                conv2: cb(2, planes, planes, 3, 1)?,
+                downsample,
+            },
+            ResNetKind::ResNet50 => Block::Bottleneck {
+                conv1: cb(1, c_in, planes, 1, 1)?,
+                conv2: cb(2, planes, planes, 3, stride)?,
+                conv3: cb(3, planes, c_out, 1, 1)?,
+                downsample,
+            },
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let identity = |ds: &Option<ConvBn>| -> Result<Tensor> {
+            match ds {
+                Some(ds) => ds.forward(x, None, false, train),
+                None => Ok(x.clone()),
+            }
+        };
+        match self {
+            Block::Basic {
+                conv1,
+                conv2,
+                downsample,
+            } => {
+                let h = conv1.forward(x, None, true, train)?;
+                let id = identity(downsample)?;
+                conv2.forward(&h, Some(&id), true, train)
+            }
+            Block::Bottleneck {
+                conv1,
+                conv2,
+                conv3,
+                downsample,
+            } => {
+                let h = conv1.forward(x, None, true, train)?;
+                let h = conv2.forward(&h, None, true, train)?;
+                let id = identity(downsample)?;
+                conv3.forward(&h, Some(&id), true, train)
+            }
+        }
+    }
+}
+
+/// The ResNet body: stem (7x7/2 conv, frozen BN, ReLU, 3x3/2 max-pool) and `layer1..layerN`.
+#[derive(Clone, Debug)]
+pub struct Backbone {
+    cfg: BackboneConfig,
+    stem: ConvBn,
+    stages: Vec<Vec<Block>>,
+}
+
+impl Backbone {
+    /// Builds the network, taking its variables from `vb` (the caller passes
+    /// `vb.pp("backbone").pp("0").pp("body")` for the reference's key names). Frozen parts
+    /// (see [`BackboneConfig::train_from_stage`]) and all batch-norm buffers are detached, so an
+    /// optimiser over the var map leaves them unchanged.
+    pub fn new(cfg: &BackboneConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let base = cfg.base_width;
+        let stem = ConvBn::new(
+            3,
+            base,
+            7,
+            2,
+            cfg.train_from_stage == 0,
+            vb.pp("conv1"),
+            vb.pp("bn1"),
+        )?;
+        let mut stages = Vec::with_capacity(cfg.num_stages);
+        let mut c_in = base;
+        for (i, &n_blocks) in cfg
+            .kind
+            .blocks_per_stage()
+            .iter()
+            .enumerate()
+            .take(cfg.num_stages)
+        {
+            let planes = base << i;
+            let trainable = i + 1 >= cfg.train_from_stage;
+            let stage_vb = vb.pp(format!("layer{}", i + 1));
+            let mut blocks = Vec::with_capacity(n_blocks);
+            for j in 0..n_blocks {
+                let stride = if i > 0 && j == 0 { 2 } else { 1 };
+                blocks.push(Block::new(
+                    cfg.kind,
+                    c_in,
+                    planes,
+                    stride,
+                    trainable,
+                    stage_vb.pp(j),
+                )?);
+                c_in = planes * cfg.kind.expansion();
+            }
+            stages.push(blocks);
+        }
+        Ok(Self {
+            cfg: *cfg,
+            stem,
+            stages,
+        })
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &BackboneConfig {
+        &self.cfg
+    }
+
+    /// Channels of each returned feature map (e.g. 64, 128, 256, 512 for ResNet-18 at width 64;
+    /// 256 .. 2048 for ResNet-50).
+    pub fn stage_channels(&self) -> Vec<usize> {
+        self.cfg.stage_channels()
+    }
+
+    /// Output stride of each returned feature map (4, 8, 16, 32).
+    pub fn stage_strides(&self) -> Vec<usize> {
+        self.cfg.stage_strides()
+    }
+
+    /// Whether the stem (stage 0) or stage `i` (1-based) has trained weights.
+    pub fn stage_is_trainable(&self, stage: usize) -> bool {
+        match stage {
+            0 => self.stem.is_trainable(),
+            i => self
+                .stages
+                .get(i - 1)
+                .and_then(|s| s.first())
+                .is_some_and(|b| match b {
+                    Block::Basic { conv1, .. } | Block::Bottleneck { conv1, .. } => {
+                        conv1.is_trainable()
+                    }
+                }),
+        }
+    }
+
+    fn run(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
+        if x.rank() != 4 || x.dim(1)? != 3 {
+            bail!("backbone: expected input [B, 3, H, W], got {:?}", x.dims());
+        }
+        let (h, w) = (x.dim(D::Minus2)?, x.dim(D::Minus1)?);
+        if h < 2 || w < 2 {
+            bail!("backbone: input {h}x{w} is too small");
+        }
+        let mut x = self.stem.forward(x, None, true, train)?;
+        x = max_pool2d_3x3_s2_p1(&x)?;
+        let mut out = Vec::with_capacity(self.stages.len());
+        for stage in &self.stages {
+            for block in stage {
+                x = block.forward(&x, train)?;
+            }
+            out.push(x.clone());
+        }
+        Ok(out)
+    }
+
+    /// Training forward pass: `x` `[B, 3, H, W]` (normalised image) -> one feature map per kept
+    /// stage, `[B, C_i, H_i, W_i]` with `H_i = ceil`-style halvings of `H` (as PyTorch). Records
+    /// the autograd graph of the trainable stages.
+    pub fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        self.run(x, true)
+    }
+
+    /// Inference forward pass: as [`Backbone::forward`] with every weight detached, so no
+    /// autograd graph is built and no im2col matrices are kept.
+    pub fn forward_inference(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        self.run(&x.detach(), false)
+    }
+}

@@ -1,0 +1,373 @@
+//! Outputs and gradients of the im2col convolution and the padded max-pool, against candle's
+//! own ops (where those work: even sizes) and against central finite differences (any size).
+
+#![allow(clippy::unwrap_used)]
+
+use candle_core::{Device, Tensor, Var};
+use linedet3d::ops::{conv2d, conv2d_fused, max_pool2d_3x3_s2_p1, ConvEpilogue};
+
+fn values(n: usize, seed: f32) -> Vec<f32> {
+    (0..n)
+        .map(|i| ((i as f32 + seed) * 1.618_034).sin() * 0.9 + 0.05 * ((i % 7) as f32 - 3.0))
+        .collect()
+}
+
+fn tensor(dims: &[usize], seed: f32) -> Tensor {
+    let n = dims.iter().product();
+    Tensor::from_vec(values(n, seed), dims, &Device::Cpu).unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// `sum(y * r)` in f64, `r` a fixed weighting so every output element matters.
+fn weighted_sum(y: &Tensor, r: &[f32]) -> f64 {
+    let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    y.iter().zip(r).map(|(a, b)| *a as f64 * *b as f64).sum()
+}
+
+/// Central differences of `loss(inputs)` with respect to input `which`, at `probes` elements
+/// spread over it, compared with `analytic`.
+fn check_fd(
+    inputs: &[Tensor],
+    which: usize,
+    analytic: &Tensor,
+    loss: &dyn Fn(&[Tensor]) -> f64,
+    step: f32,
+    what: &str,
+) {
+    let base = inputs[which]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let analytic = analytic.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(base.len(), analytic.len(), "{what}: gradient size");
+    let probes = 17.min(base.len());
+    let stride = (base.len() / probes).max(1);
+    let mut checked = 0;
+    for idx in (0..base.len()).step_by(stride).chain([base.len() - 1]) {
+        let eval = |delta: f32| {
+            let mut v = base.clone();
+            v[idx] += delta;
+            let mut ins = inputs.to_vec();
+            ins[which] = Tensor::from_vec(v, inputs[which].dims(), &Device::Cpu).unwrap();
+            loss(&ins)
+        };
+        let numeric = (eval(step) - eval(-step)) / (2.0 * step as f64);
+        let a = analytic[idx] as f64;
+        let tol = 2e-3 + 1e-2 * numeric.abs().max(a.abs());
+        assert!(
+            (numeric - a).abs() <= tol,
+            "{what}: element {idx}: analytic {a} vs numeric {numeric}"
+        );
+        checked += 1;
+    }
+    assert!(checked >= 2);
+}
+
+/// Gradients of `sum(conv(x, w, b) * r)` from our backward pass.
+fn our_grads(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    s: usize,
+    p: usize,
+) -> (Tensor, Tensor, Tensor, Option<Tensor>) {
+    let xv = Var::from_tensor(x).unwrap();
+    let wv = Var::from_tensor(w).unwrap();
+    let bv = b.map(|b| Var::from_tensor(b).unwrap());
+    let y = conv2d(
+        xv.as_tensor(),
+        wv.as_tensor(),
+        bv.as_ref().map(|b| b.as_tensor()),
+        s,
+        p,
+    )
+    .unwrap();
+    let r = tensor(y.dims(), 0.5);
+    let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let gx = grads.get(xv.as_tensor()).expect("x grad").clone();
+    let gw = grads.get(wv.as_tensor()).expect("w grad").clone();
+    let gb = bv.map(|b| grads.get(b.as_tensor()).expect("bias grad").clone());
+    (y, gx, gw, gb)
+}
+
+#[test]
+fn conv_matches_candle_forward_and_backward_on_even_sizes() {
+    // (batch, cin, cout, h, w, k, stride, pad)
+    let cases = [
+        (2, 3, 4, 8, 6, 3, 1, 1),
+        (2, 3, 5, 8, 10, 3, 2, 1),
+        (1, 3, 4, 12, 8, 7, 2, 3),
+        (2, 4, 6, 6, 8, 1, 1, 0),
+        (2, 4, 6, 6, 8, 1, 2, 0),
+    ];
+    for (bn, ci, co, h, w, k, s, p) in cases {
+        let what = format!("b{bn} {ci}->{co} {h}x{w} k{k} s{s} p{p}");
+        let x = tensor(&[bn, ci, h, w], 0.1);
+        let wt = tensor(&[co, ci, k, k], 2.3);
+        let (y, gx, gw, _) = our_grads(&x, &wt, None, s, p);
+        let xv = Var::from_tensor(&x).unwrap();
+        let wv = Var::from_tensor(&wt).unwrap();
+        let yc = xv.as_tensor().conv2d(wv.as_tensor(), p, s, 1, 1).unwrap();
+        assert!(
+            max_abs_diff(&y, &yc) < 1e-4,
+            "{what}: forward differs by {}",
+            max_abs_diff(&y, &yc)
+        );
+        let r = tensor(yc.dims(), 0.5);
+        let grads = (&yc * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gxc = grads.get(xv.as_tensor()).unwrap();
+        let gwc = grads.get(wv.as_tensor()).unwrap();
+        assert!(
+            max_abs_diff(&gx, gxc) < 1e-4,
+            "{what}: dx differs by {}",
+            max_abs_diff(&gx, gxc)
+        );
+        assert!(
+            max_abs_diff(&gw, gwc) < 1e-3,
+            "{what}: dw differs by {}",
+            max_abs_diff(&gw, gwc)
+        );
+    }
+}
+
+#[test]
+fn conv_gradients_match_finite_differences_on_odd_and_mixed_parity_sizes() {
+    // Stride 2 with H odd and W even (and the reverse) breaks candle's conv backward.
+    let cases = [
+        (2, 3, 4, 7, 6, 3, 2, 1),
+        (1, 2, 3, 6, 9, 3, 2, 1),
+        (2, 3, 2, 9, 7, 7, 2, 3),
+        (1, 3, 4, 5, 5, 3, 1, 1),
+        (2, 3, 4, 5, 8, 1, 2, 0),
+        (1, 3, 4, 5, 7, 1, 1, 0),
+    ];
+    for (bn, ci, co, h, w, k, s, p) in cases {
+        let what = format!("b{bn} {ci}->{co} {h}x{w} k{k} s{s} p{p}");
+        let x = tensor(&[bn, ci, h, w], 0.3);
+        let wt = tensor(&[co, ci, k, k], 1.7);
+        let b = tensor(&[co], 4.2);
+        let (y, gx, gw, gb) = our_grads(&x, &wt, Some(&b), s, p);
+        assert_eq!(
+            y.dims(),
+            &[bn, co, (h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1]
+        );
+        let r = tensor(y.dims(), 0.5)
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let loss = |ins: &[Tensor]| {
+            weighted_sum(&conv2d(&ins[0], &ins[1], Some(&ins[2]), s, p).unwrap(), &r)
+        };
+        let ins = [x, wt, b];
+        check_fd(&ins, 0, &gx, &loss, 1e-2, &format!("{what} dx"));
+        check_fd(&ins, 1, &gw, &loss, 1e-2, &format!("{what} dw"));
+        check_fd(&ins, 2, &gb.unwrap(), &loss, 1e-2, &format!("{what} dbias"));
+    }
+}
+
+#[test]
+fn fused_epilogue_equals_unfused_ops_with_gradients() {
+    for (h, w, k, s, p) in [(7, 6, 3, 2, 1), (6, 5, 1, 1, 0), (5, 8, 1, 2, 0)] {
+        let x = tensor(&[2, 3, h, w], 0.9);
+        let wt = tensor(&[4, 3, k, k], 0.2);
+        let scale: Vec<f32> = vec![0.5, -1.25, 2.0, 0.75];
+        let shift: Vec<f32> = vec![0.1, -0.2, 0.05, 0.3];
+        let epi = ConvEpilogue {
+            scale: Some(scale.clone()),
+            shift: Some(shift.clone()),
+            relu: true,
+        };
+        let plain = conv2d(&x, &wt, None, s, p).unwrap();
+        let res = tensor(plain.dims(), 3.3);
+        let st = Tensor::new(scale.as_slice(), &Device::Cpu)
+            .unwrap()
+            .reshape((1, 4, 1, 1))
+            .unwrap();
+        let sh = Tensor::new(shift.as_slice(), &Device::Cpu)
+            .unwrap()
+            .reshape((1, 4, 1, 1))
+            .unwrap();
+        let unfused = |x: &Tensor, wt: &Tensor, res: &Tensor| {
+            conv2d(x, wt, None, s, p)
+                .unwrap()
+                .broadcast_mul(&st)
+                .unwrap()
+                .broadcast_add(&sh)
+                .unwrap()
+                .add(res)
+                .unwrap()
+                .relu()
+                .unwrap()
+        };
+        let fused = conv2d_fused(&x, &wt, Some(&res), s, p, &epi).unwrap();
+        assert!(max_abs_diff(&fused, &unfused(&x, &wt, &res)) < 1e-5);
+        assert!(
+            fused
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .contains(&0.0),
+            "ReLU clipped nothing"
+        );
+
+        let vars: Vec<Var> = [&x, &wt, &res]
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        let r = tensor(fused.dims(), 0.5);
+        let g1 = (conv2d_fused(
+            vars[0].as_tensor(),
+            vars[1].as_tensor(),
+            Some(vars[2].as_tensor()),
+            s,
+            p,
+            &epi,
+        )
+        .unwrap()
+            * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g2 = (unfused(
+            vars[0].as_tensor(),
+            vars[1].as_tensor(),
+            vars[2].as_tensor(),
+        ) * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (i, v) in vars.iter().enumerate() {
+            let a = g1.get(v.as_tensor()).expect("fused grad");
+            let b = g2.get(v.as_tensor()).expect("unfused grad");
+            assert!(
+                max_abs_diff(a, b) < 1e-4,
+                "input {i} k{k} s{s}: {}",
+                max_abs_diff(a, b)
+            );
+        }
+    }
+}
+
+#[test]
+fn conv_skips_gradients_of_constants_and_rejects_bad_shapes() {
+    let x = tensor(&[1, 3, 5, 5], 0.1);
+    let w = Var::from_tensor(&tensor(&[2, 3, 3, 3], 0.2)).unwrap();
+    let y = conv2d(&x, w.as_tensor(), None, 1, 1).unwrap();
+    let grads = y.sum_all().unwrap().backward().unwrap();
+    assert!(grads.get(&x).is_none());
+    assert!(grads.get(w.as_tensor()).is_some());
+    // Nothing tracked: no graph.
+    assert!(!conv2d(&x, &w.as_tensor().detach(), None, 1, 1)
+        .unwrap()
+        .track_op());
+    assert!(conv2d(&x, &tensor(&[2, 4, 3, 3], 0.0), None, 1, 1).is_err());
+    assert!(conv2d(&x, &tensor(&[2, 3, 7, 7], 0.0), None, 1, 0).is_err());
+    assert!(conv2d(&x, w.as_tensor(), Some(&tensor(&[3], 0.0)), 1, 1).is_err());
+    let bad = ConvEpilogue {
+        scale: Some(vec![1.0; 3]),
+        shift: None,
+        relu: false,
+    };
+    assert!(conv2d_fused(&x, w.as_tensor(), None, 1, 1, &bad).is_err());
+}
+
+/// PyTorch's max_pool2d(3, 2, 1) written with candle ops: pad with -inf, take the 9 shifted
+/// strided views and their elementwise maximum.
+fn reference_pool(x: &Tensor) -> Tensor {
+    let (b, c, h, w) = x.dims4().unwrap();
+    let ninf = |dims: (usize, usize, usize, usize)| {
+        Tensor::full(f32::NEG_INFINITY, dims, &Device::Cpu).unwrap()
+    };
+    let xp = Tensor::cat(&[&ninf((b, c, 1, w)), x, &ninf((b, c, 1, w))], 2).unwrap();
+    let xp = Tensor::cat(&[&ninf((b, c, h + 2, 1)), &xp, &ninf((b, c, h + 2, 1))], 3).unwrap();
+    let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+    let mut out: Option<Tensor> = None;
+    for ki in 0..3 {
+        for kj in 0..3 {
+            let rows: Vec<u32> = (0..ho).map(|o| (2 * o + ki) as u32).collect();
+            let cols: Vec<u32> = (0..wo).map(|o| (2 * o + kj) as u32).collect();
+            let v = xp
+                .index_select(&Tensor::new(rows.as_slice(), &Device::Cpu).unwrap(), 2)
+                .unwrap()
+                .index_select(&Tensor::new(cols.as_slice(), &Device::Cpu).unwrap(), 3)
+                .unwrap();
+            out = Some(match out {
+                None => v,
+                Some(o) => o.maximum(&v).unwrap(),
+            });
+        }
+    }
+    out.unwrap()
+}
+
+#[test]
+fn max_pool_matches_reference_and_finite_differences() {
+    for (h, w) in [(8, 8), (7, 6), (5, 9), (1, 4), (2, 3)] {
+        let x = tensor(&[2, 3, h, w], 0.7);
+        let y = max_pool2d_3x3_s2_p1(&x).unwrap();
+        assert_eq!(y.dims(), &[2, 3, (h - 1) / 2 + 1, (w - 1) / 2 + 1]);
+        assert_eq!(max_abs_diff(&y, &reference_pool(&x)), 0.0, "{h}x{w}");
+
+        let xv = Var::from_tensor(&x).unwrap();
+        let r = tensor(y.dims(), 0.5);
+        let grads = (max_pool2d_3x3_s2_p1(xv.as_tensor()).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gx = grads.get(xv.as_tensor()).expect("pool grad");
+        let rv = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let loss = |ins: &[Tensor]| weighted_sum(&max_pool2d_3x3_s2_p1(&ins[0]).unwrap(), &rv);
+        // Distinct values at least ~1e-3 apart would be needed for a larger step; 1e-4 keeps the
+        // argmax fixed for these inputs.
+        check_fd(
+            std::slice::from_ref(&x),
+            0,
+            gx,
+            &loss,
+            1e-4,
+            &format!("pool {h}x{w}"),
+        );
+        // Gradient mass is conserved: every output sends its gradient to exactly one input.
+        let total: f32 = gx.sum_all().unwrap().to_scalar().unwrap();
+        let want: f32 = r.sum_all().unwrap().to_scalar().unwrap();
+        assert!((total - want).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn max_pool_ties_go_to_the_first_maximum() {
+    let x = Var::from_tensor(
+        &Tensor::ones((1, 1, 3, 3), candle_core::DType::F32, &Device::Cpu).unwrap(),
+    )
+    .unwrap();
+    let y = max_pool2d_3x3_s2_p1(x.as_tensor()).unwrap();
+    assert_eq!(y.dims(), &[1, 1, 2, 2]);
+    let g = y.sum_all().unwrap().backward().unwrap();
+    let g = g
+        .get(x.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    // Windows start at (-1,-1), (-1,1), (1,-1), (1,1): first valid elements 0, 1, 3, 4.
+    assert_eq!(g, vec![1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+}
