@@ -10,7 +10,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod cmd;
-mod io;
+
+use binpose::io;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -34,6 +35,10 @@ enum Command {
     Convert(cmd::convert::ConvertArgs),
     /// Solve bin poses from 3D line segments given in a JSON file (the geometry interface).
     PoseFromLines(cmd::pose::PoseArgs),
+    /// Run the network on a raw, already normalised input tensor (the network interface).
+    DetectRaw(cmd::detect_raw::DetectRawArgs),
+    /// Estimate the bin's pose in a scan (or a folder of scans) with a trained model.
+    Predict(cmd::predict::PredictArgs),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +51,8 @@ fn main() -> ExitCode {
         Command::Info(a) => cmd::info::run(a),
         Command::Convert(a) => cmd::convert::run(a),
         Command::PoseFromLines(a) => cmd::pose::run(a),
+        Command::DetectRaw(a) => cmd::detect_raw::run(a),
+        Command::Predict(a) => cmd::predict::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,286 @@
+//! `binpose predict`: the pose of the bin in a scan (or every scan of a folder).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use bin_cloud::BinCatalog;
+use binpose::model::default_model_dir;
+use binpose::pipeline::{solve, BinSize, Detections, Estimate, Estimator, SolverKind};
+use binpose::render::{bin_box_edges_mm, draw_scan, write_scene_ply, Overlay};
+use binpose_viz::Rgb;
+use serde::Serialize;
+
+use crate::io::{read_scan, write_atomic, write_atomic_with, ScanFormat};
+
+/// Arguments of `binpose predict`.
+///
+/// No ground truth is needed. The bin's height is required (the pose's origin is the bin's
+/// centre, half the height below the rim): give it directly or as a catalog entry, which also
+/// gives the length and width the robust solver and the drawn box use.
+#[derive(clap::Args)]
+pub struct PredictArgs {
+    /// A scan (.exr or .ply), or a folder: every .exr/.ply in it, with a progress bar.
+    pub scan: PathBuf,
+    /// Model bundle (folder with model.json + model.safetensors); default: the shipped model.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Outer bin height in mm.
+    #[arg(long, conflicts_with = "bin_model_id")]
+    pub bin_height: Option<f64>,
+    /// Outer length and width of the bin's top in mm (optional with --bin-height).
+    #[arg(long, num_args = 2, value_names = ["LENGTH", "WIDTH"], requires = "bin_height")]
+    pub bin_top: Option<Vec<f64>>,
+    /// Bin model id in the catalog (height, length and width from there).
+    #[arg(long)]
+    pub bin_model_id: Option<u32>,
+    /// Bin catalog JSON (default: the published bins' catalog built into binpose).
+    #[arg(long, requires = "bin_model_id")]
+    pub catalog: Option<PathBuf>,
+    /// Pose solver.
+    #[arg(long, value_enum, default_value_t = SolverKind::Robust)]
+    pub solver: SolverKind,
+    /// Write the result as JSON (a folder in batch mode).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Draw segments and the projected bin box on the depth image (a folder in batch mode).
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// Write the cloud with segments and box edges as PLY (a folder in batch mode).
+    #[arg(long)]
+    pub ply: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct SegmentOut {
+    p1_mm: [f64; 3],
+    p2_mm: [f64; 3],
+    score: f64,
+}
+
+#[derive(Serialize)]
+struct PredictionOut {
+    scan: String,
+    /// Bin -> camera, 4x4 row-major, mm.
+    transform: [[f64; 4]; 4],
+    translation_mm: [f64; 3],
+    quaternion_wxyz: [f64; 4],
+    segments: Vec<SegmentOut>,
+    solver: &'static str,
+    residual_mm: f64,
+    bin_height_mm: f64,
+    bin_top_mm: Option<[f64; 2]>,
+}
+
+fn bin_size(args: &PredictArgs) -> Result<BinSize> {
+    if let Some(id) = args.bin_model_id {
+        let catalog = match &args.catalog {
+            Some(p) => BinCatalog::from_path(p)?,
+            None => BinCatalog::builtin()?,
+        };
+        let Some(bin) = catalog.bin_model(id) else {
+            bail!(
+                "bin model {id} is not in the catalog{}",
+                args.catalog
+                    .as_ref()
+                    .map(|p| format!(" {}", p.display()))
+                    .unwrap_or_default()
+            );
+        };
+        return Ok(BinSize {
+            height_mm: bin.height_mm,
+            top_mm: Some([bin.outer_length_mm, bin.outer_width_mm]),
+        });
+    }
+    let Some(h) = args.bin_height else {
+        bail!("the bin's height is needed: pass --bin-height MM or --bin-model-id N");
+    };
+    if !(h.is_finite() && h > 0.0) {
+        bail!("--bin-height must be a positive number of mm, got {h}");
+    }
+    let top_mm = match args.bin_top.as_deref() {
+        Some([l, w]) if l.is_finite() && w.is_finite() && *l > 0.0 && *w > 0.0 => {
+            Some([l.max(*w), l.min(*w)])
+        }
+        Some(v) => bail!("--bin-top needs two positive numbers of mm, got {v:?}"),
+        None => None,
+    };
+    Ok(BinSize {
+        height_mm: h,
+        top_mm,
+    })
+}
+
+fn scans_in(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut scans: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading folder {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && ScanFormat::from_extension(p).is_some())
+        .collect();
+    scans.sort();
+    if scans.is_empty() {
+        bail!("{}: no .exr or .ply scans in this folder", dir.display());
+    }
+    Ok(scans)
+}
+
+/// Runs `binpose predict`.
+pub fn run(args: PredictArgs) -> Result<()> {
+    let size = bin_size(&args)?;
+    let model = args.model.clone().unwrap_or_else(default_model_dir);
+    let mut est = Estimator::load(&model)?;
+    if !args.scan.is_dir() {
+        let out = predict_one(&mut est, &args.scan, &size, &args, None)?;
+        print_prediction(&out);
+        return Ok(());
+    }
+    let scans = scans_in(&args.scan)?;
+    for dir in [&args.json, &args.png, &args.ply].into_iter().flatten() {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating folder {}", dir.display()))?;
+    }
+    let bar = indicatif::ProgressBar::new(scans.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} scans {per_sec} eta {eta} {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut failures = 0usize;
+    for scan in &scans {
+        let stem = scan
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        match predict_one(&mut est, scan, &size, &args, Some(&stem)) {
+            Ok(out) => bar.println(format!(
+                "{}  t = [{:.1}, {:.1}, {:.1}] mm  residual {:.1} mm",
+                scan.display(),
+                out.translation_mm[0],
+                out.translation_mm[1],
+                out.translation_mm[2],
+                out.residual_mm
+            )),
+            Err(e) => {
+                failures += 1;
+                bar.println(format!("{}: error: {e:#}", scan.display()));
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    eprintln!("binpose: {} scans, {} failed", scans.len(), failures);
+    if failures == scans.len() {
+        bail!("no scan in {} could be processed", args.scan.display());
+    }
+    Ok(())
+}
+
+fn output_path(arg: &Option<PathBuf>, batch_stem: Option<&str>, ext: &str) -> Option<PathBuf> {
+    let p = arg.as_ref()?;
+    Some(match batch_stem {
+        Some(stem) => p.join(format!("{stem}.{ext}")),
+        None => p.clone(),
+    })
+}
+
+fn predict_one(
+    est: &mut Estimator,
+    scan: &Path,
+    size: &BinSize,
+    args: &PredictArgs,
+    batch_stem: Option<&str>,
+) -> Result<PredictionOut> {
+    let loaded = read_scan(scan)?;
+    let cloud = loaded.cloud;
+    let dets = est
+        .detect(&cloud)
+        .with_context(|| format!("{}", scan.display()))?;
+    let estimate =
+        solve(&dets, size, args.solver).with_context(|| format!("{}: pose", scan.display()))?;
+    let out = prediction(scan, &dets, &estimate, size);
+    if let Some(path) = output_path(&args.json, batch_stem, "json") {
+        write_atomic(
+            &path,
+            (serde_json::to_string_pretty(&out)? + "\n").as_bytes(),
+        )?;
+    }
+    let top4: Vec<[f64; 6]> = dets.segments_mm.iter().take(4).copied().collect();
+    let box_edges = bin_box_edges_mm(&estimate.pose, size);
+    if let Some(path) = output_path(&args.png, batch_stem, "png") {
+        let caption = format!(
+            "{} solver, residual {:.1} mm",
+            estimate.solver.name(),
+            estimate.residual_mm
+        );
+        let img = draw_scan(
+            &cloud,
+            &[
+                Overlay {
+                    segments_mm: &box_edges,
+                    color: Rgb::YELLOW,
+                    thickness: 1,
+                },
+                Overlay {
+                    segments_mm: &top4,
+                    color: Rgb::MAGENTA,
+                    thickness: 2,
+                },
+            ],
+            &caption,
+        )?;
+        write_atomic_with(&path, |tmp| Ok(img.save_png(tmp)?))?;
+    }
+    if let Some(path) = output_path(&args.ply, batch_stem, "ply") {
+        let mut lines = top4.clone();
+        lines.extend_from_slice(&box_edges);
+        write_atomic_with(&path, |tmp| write_scene_ply(tmp, &cloud, &lines))?;
+    }
+    Ok(out)
+}
+
+fn prediction(scan: &Path, dets: &Detections, e: &Estimate, size: &BinSize) -> PredictionOut {
+    let t = e.pose.translation_mm;
+    PredictionOut {
+        scan: scan.display().to_string(),
+        transform: e.pose.to_matrix4_row_major(),
+        translation_mm: [t.x, t.y, t.z],
+        quaternion_wxyz: e.pose.quaternion_wxyz(),
+        segments: dets
+            .segments_mm
+            .iter()
+            .zip(&dets.scores)
+            .map(|(s, &score)| SegmentOut {
+                p1_mm: [s[0], s[1], s[2]],
+                p2_mm: [s[3], s[4], s[5]],
+                score,
+            })
+            .collect(),
+        solver: e.solver.name(),
+        residual_mm: e.residual_mm,
+        bin_height_mm: size.height_mm,
+        bin_top_mm: size.top_mm,
+    }
+}
+
+fn print_prediction(p: &PredictionOut) {
+    println!("scan {}", p.scan);
+    println!("bin -> camera (mm):");
+    for row in &p.transform {
+        println!(
+            "  {:10.6} {:10.6} {:10.6} {:10.2}",
+            row[0], row[1], row[2], row[3]
+        );
+    }
+    let [x, y, z] = p.translation_mm;
+    println!("translation_mm  [{x:.2}, {y:.2}, {z:.2}]");
+    let [qw, qx, qy, qz] = p.quaternion_wxyz;
+    println!("quaternion_wxyz [{qw:.6}, {qx:.6}, {qy:.6}, {qz:.6}]");
+    println!("segments (mm, best first):");
+    for s in &p.segments {
+        println!(
+            "  score {:.3}  [{:8.1} {:8.1} {:8.1}] -> [{:8.1} {:8.1} {:8.1}]",
+            s.score, s.p1_mm[0], s.p1_mm[1], s.p1_mm[2], s.p2_mm[0], s.p2_mm[1], s.p2_mm[2]
+        );
+    }
+    println!("solver {}  residual {:.2} mm", p.solver, p.residual_mm);
+}

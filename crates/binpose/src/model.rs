@@ -1,0 +1,118 @@
+//! The model bundle: what `cargo xtask train` ships and `binpose predict` loads.
+//!
+//! A bundle is a folder holding `model.safetensors` (weights, keys as the reference's PyTorch
+//! state dict) and `model.json` ([`ModelCard`]: configuration, stage, input size and the
+//! normalisation the network was trained with). `--model` may name the folder, the
+//! `model.json` or the `.safetensors` file (then `model.json` is looked for beside it).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use bin_cloud::normalize::Normalization;
+use linedet3d::LetrConfig;
+use serde::{Deserialize, Serialize};
+
+/// Format tag of [`ModelCard`].
+pub const MODEL_FORMAT: &str = "binpose-model/1";
+
+/// File name of the weights inside a bundle.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+/// File name of the card inside a bundle.
+pub const CARD_FILE: &str = "model.json";
+
+/// `model.json`: everything needed to run the weights. The network input size is the
+/// configuration's `input_width` x `input_height`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelCard {
+    /// Always [`MODEL_FORMAT`].
+    pub format: String,
+    /// 1: coarse model (LETR); 2: fine model (LETRstack).
+    pub stage: u8,
+    /// The network configuration (the reference's argument names).
+    pub config: LetrConfig,
+    /// The per-channel normalisation the network was trained with (inputs and line targets).
+    pub normalization: Normalization,
+    /// Free-form facts about training (data, epochs, time, machine).
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+/// Where a bundle's two files are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BundlePaths {
+    /// `model.json`.
+    pub card: PathBuf,
+    /// The weights.
+    pub weights: PathBuf,
+}
+
+impl BundlePaths {
+    /// Resolves `--model`: a folder, a `model.json`, or a `.safetensors` file.
+    pub fn resolve(path: &Path) -> Result<Self> {
+        if path.is_dir() {
+            return Ok(Self {
+                card: path.join(CARD_FILE),
+                weights: path.join(WEIGHTS_FILE),
+            });
+        }
+        let dir = path.parent().unwrap_or(Path::new("."));
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("json") => Ok(Self {
+                card: path.to_path_buf(),
+                weights: dir.join(WEIGHTS_FILE),
+            }),
+            Some("safetensors") => Ok(Self {
+                card: dir.join(CARD_FILE),
+                weights: path.to_path_buf(),
+            }),
+            _ if !path.exists() => bail!("{}: no such model folder or file", path.display()),
+            _ => bail!(
+                "{}: a model is a folder with {CARD_FILE} and {WEIGHTS_FILE}, or one of those files",
+                path.display()
+            ),
+        }
+    }
+}
+
+impl ModelCard {
+    /// Reads and checks `model.json`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading model card {}", path.display()))?;
+        let card: ModelCard = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a binpose model card", path.display()))?;
+        card.check()
+            .with_context(|| format!("{}", path.display()))?;
+        Ok(card)
+    }
+
+    /// Checks the card's own consistency.
+    pub fn check(&self) -> Result<()> {
+        if self.format != MODEL_FORMAT {
+            bail!("format {:?}, expected {MODEL_FORMAT:?}", self.format);
+        }
+        if self.config.input_width == 0 || self.config.input_height == 0 {
+            bail!(
+                "input size {} x {}",
+                self.config.input_width,
+                self.config.input_height
+            );
+        }
+        Normalization::new(self.normalization.mean_mm, self.normalization.std_mm)?;
+        self.config
+            .validate(self.stage)
+            .map_err(|e| anyhow::anyhow!("configuration: {e}"))?;
+        Ok(())
+    }
+
+    /// Writes the card as pretty JSON.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+/// The model shipped with the repository (trained with `cargo xtask train` on synthetic data).
+pub fn default_model_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/models/letr3d-cpu")
+}

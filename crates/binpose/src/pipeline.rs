@@ -1,0 +1,229 @@
+//! A scan in, a bin pose out.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use bin_cloud::StructuredCloud;
+use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
+use binpose_geom::{pose_from_segments, Pose, Segment3};
+use candle_core::{Device, Tensor};
+use linedet3d::Detector;
+use nalgebra::Point3;
+use serde::Serialize;
+
+use crate::model::{BundlePaths, ModelCard};
+
+/// Which pose procedure turns segments into a pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SolverKind {
+    /// The paper's procedure (top-4 segments, SVD plane, merged endpoints).
+    Paper,
+    /// Consensus plane and a rectangle of the bin's size fitted to all scored segments.
+    Robust,
+}
+
+impl SolverKind {
+    /// Lower-case name, as in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            SolverKind::Paper => "paper",
+            SolverKind::Robust => "robust",
+        }
+    }
+}
+
+/// What the pose solvers need to know of the bin.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct BinSize {
+    /// Full outer height (mm): the pose's origin is the bin's centre, half of it below the rim.
+    pub height_mm: f64,
+    /// Outer `[length, width]` of the top (mm), when known (the robust solver estimates it
+    /// from the segments otherwise).
+    pub top_mm: Option<[f64; 2]>,
+}
+
+/// The network's segments for one scan, in camera-frame millimetres, best score first.
+#[derive(Clone, Debug, Serialize)]
+pub struct Detections {
+    /// `[x1, y1, z1, x2, y2, z2]` mm per query, sorted by descending score.
+    pub segments_mm: Vec<[f64; 6]>,
+    /// Line probability of each segment (softmax of the class logits).
+    pub scores: Vec<f64>,
+}
+
+impl Detections {
+    /// The segments as geometry types.
+    pub fn segments(&self) -> Vec<Segment3> {
+        self.segments_mm
+            .iter()
+            .map(|s| Segment3::new(Point3::new(s[0], s[1], s[2]), Point3::new(s[3], s[4], s[5])))
+            .collect()
+    }
+}
+
+/// A solved pose with how well it fits.
+#[derive(Clone, Debug)]
+pub struct Estimate {
+    /// Bin -> camera pose.
+    pub pose: Pose,
+    /// The solver that produced it.
+    pub solver: SolverKind,
+    /// RMS distance (mm) of the used segments' endpoints to the posed bin's top rectangle
+    /// (robust solver: its own residual over its inliers).
+    pub residual_mm: f64,
+}
+
+/// A loaded model, ready to run on scans.
+pub struct Estimator {
+    card: ModelCard,
+    detector: Detector,
+    device: Device,
+    scratch: Vec<[f32; 3]>,
+}
+
+impl Estimator {
+    /// Loads a model bundle (see [`crate::model`]). A checkpoint that does not match the card's
+    /// configuration fails here, naming the first mismatched tensors.
+    pub fn load(model: &Path) -> Result<Self> {
+        let paths = BundlePaths::resolve(model)?;
+        let card = ModelCard::read(&paths.card)?;
+        let device = Device::Cpu;
+        let (detector, _report) = Detector::load(&card.config, card.stage, &paths.weights, &device)
+            .with_context(|| {
+                format!(
+                    "loading weights {} with the configuration of {}",
+                    paths.weights.display(),
+                    paths.card.display()
+                )
+            })?;
+        Ok(Self {
+            card,
+            detector,
+            device,
+            scratch: Vec::new(),
+        })
+    }
+
+    /// The model's card.
+    pub fn card(&self) -> &ModelCard {
+        &self.card
+    }
+
+    /// Resizes (aspect kept, centred zero padding, nearest-exact as the reference) and
+    /// normalises `cloud` into the network input `[1, 3, H, W]`.
+    pub fn input_tensor(&mut self, cloud: &StructuredCloud) -> Result<Tensor> {
+        let (w, h) = (self.card.config.input_width, self.card.config.input_height);
+        let mut buf = vec![0f32; 3 * w * h];
+        self.card
+            .normalization
+            .fit_normalize_into(cloud, w, h, &mut self.scratch, &mut buf)?;
+        Ok(Tensor::from_vec(buf, (1, 3, h, w), &self.device)?)
+    }
+
+    /// Runs the network on a scan: segments in camera-frame mm with their scores.
+    pub fn detect(&mut self, cloud: &StructuredCloud) -> Result<Detections> {
+        if cloud.valid_count() == 0 {
+            bail!("the scan has no valid points");
+        }
+        let x = self.input_tensor(cloud)?;
+        let out = self.detector.infer(&x)?;
+        let probs = candle_nn::ops::softmax(&out.pred_logits, 2)?;
+        let probs: Vec<Vec<f32>> = probs.squeeze(0)?.to_vec2()?;
+        let lines: Vec<Vec<f32>> = out.pred_lines.squeeze(0)?.to_vec2()?;
+        let norm = &self.card.normalization;
+        let mut dets: Vec<([f64; 6], f64)> = lines
+            .iter()
+            .zip(&probs)
+            .map(|(l, p)| {
+                let mut s = [0f64; 6];
+                for (k, v) in s.iter_mut().enumerate() {
+                    *v = l.get(k).copied().unwrap_or(f32::NAN) as f64;
+                }
+                (
+                    norm.denormalize_segment(&s),
+                    p.first().copied().unwrap_or(0.0) as f64,
+                )
+            })
+            .collect();
+        if dets
+            .iter()
+            .any(|(s, p)| !p.is_finite() || s.iter().any(|v| !v.is_finite()))
+        {
+            bail!("the network produced non-finite outputs");
+        }
+        dets.sort_by(|a, b| b.1.total_cmp(&a.1));
+        Ok(Detections {
+            segments_mm: dets.iter().map(|d| d.0).collect(),
+            scores: dets.iter().map(|d| d.1).collect(),
+        })
+    }
+}
+
+/// Solves the pose of a bin of `size` from detections.
+pub fn solve(dets: &Detections, size: &BinSize, solver: SolverKind) -> Result<Estimate> {
+    let segments = dets.segments();
+    match solver {
+        SolverKind::Paper => {
+            let pose = pose_from_segments(&segments, &dets.scores, size.height_mm)?;
+            let top: Vec<Segment3> = segments.iter().take(4).copied().collect();
+            let residual_mm = rim_residual_mm(&pose, &top, size);
+            Ok(Estimate {
+                pose,
+                solver,
+                residual_mm,
+            })
+        }
+        SolverKind::Robust => {
+            let fit = robust_pose_from_segments(
+                &segments,
+                &dets.scores,
+                size.height_mm,
+                size.top_mm,
+                &RobustConfig::default(),
+            )?;
+            Ok(Estimate {
+                pose: fit.pose,
+                solver,
+                residual_mm: fit.residual_mm,
+            })
+        }
+    }
+}
+
+/// RMS distance (mm) of the segments' endpoints to the posed bin's top rectangle outline (or,
+/// without a known top size, to the top plane).
+pub fn rim_residual_mm(pose: &Pose, segments: &[Segment3], size: &BinSize) -> f64 {
+    let inv = pose.isometry().inverse();
+    let half_h = size.height_mm / 2.0;
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for s in segments {
+        for p in [s.p1, s.p2] {
+            let q = inv * p;
+            let dz = q.z - half_h;
+            let d2 = match size.top_mm {
+                Some([l, w]) => {
+                    let (hx, hy) = (l / 2.0, w / 2.0);
+                    // distance to the rectangle outline in the top plane
+                    let (ax, ay) = (q.x.abs(), q.y.abs());
+                    let dx_out = (ax - hx).max(0.0);
+                    let dy_out = (ay - hy).max(0.0);
+                    let inplane = if dx_out > 0.0 || dy_out > 0.0 {
+                        (dx_out * dx_out + dy_out * dy_out).sqrt()
+                    } else {
+                        (hx - ax).min(hy - ay)
+                    };
+                    inplane * inplane + dz * dz
+                }
+                None => dz * dz,
+            };
+            sum += d2;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return f64::NAN;
+    }
+    (sum / n as f64).sqrt()
+}
