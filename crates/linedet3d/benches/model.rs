@@ -3,7 +3,8 @@
 //! Run with one math thread, as training does on the 2-core machine:
 //! `RAYON_NUM_THREADS=1 cargo bench -p linedet3d --bench model`.
 //! `LINEDET3D_BENCH_PAPER=0` skips the (slow) paper-preset inference;
-//! `LINEDET3D_BENCH_CANDIDATES=1` adds the variants the CPU preset was chosen against.
+//! `LINEDET3D_BENCH_CANDIDATES=1` adds the variants the CPU preset was chosen against;
+//! `LINEDET3D_BENCH_PAPER_TRAIN=1` adds a paper-preset training step (batch 1, slow).
 #![allow(clippy::unwrap_used, missing_docs)]
 
 use std::time::Duration;
@@ -134,6 +135,11 @@ fn benches(c: &mut Criterion) {
         for (name, cfg) in candidates() {
             bench_train_step(c, name, &cfg, 1, &[16]);
         }
+        let frozen = LetrConfig {
+            layer1_frozen: true,
+            ..cpu.clone()
+        };
+        bench_train_step(c, "cpu_layer1_frozen", &frozen, 2, &[16]);
     }
     if std::env::var("LINEDET3D_BENCH_PAPER")
         .map(|v| v != "0")
@@ -141,6 +147,9 @@ fn benches(c: &mut Criterion) {
     {
         let paper = LetrConfig::paper();
         bench_inference(c, "paper", &paper, 1, 10);
+        if std::env::var("LINEDET3D_BENCH_PAPER_TRAIN").is_ok_and(|v| v != "0") {
+            bench_train_step(c, "paper", &paper, 1, &[1]);
+        }
     }
 }
 
