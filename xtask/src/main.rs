@@ -5,6 +5,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod defaults;
+mod eval;
 mod split;
 mod synth;
 
@@ -22,6 +24,16 @@ enum Command {
     Synth(synth::SynthArgs),
     /// Re-split a dataset.json by scene into train/val/test.
     Split(split::SplitArgs),
+    /// Evaluate a model on a dataset split (both pose solvers, report, CSV, pictures).
+    Eval(eval::EvalArgs),
+}
+
+/// The repository root (xtask lives in `ROOT/xtask`).
+pub(crate) fn repo_root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_else(|| std::path::PathBuf::from("."))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -29,5 +41,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Synth(args) => synth::run(args),
         Command::Split(args) => split::run(args),
+        Command::Eval(args) => eval::run(args),
     }
 }

@@ -8,6 +8,7 @@
 //!
 //! The `binpose` binary and `cargo xtask eval` are thin layers over this.
 
+pub mod evaluate;
 pub mod io;
 pub mod model;
 pub mod pipeline;

@@ -1,0 +1,453 @@
+//! Evaluation of a model on a dataset split: detection and pose for every scan, errors
+//! against the ground truth, the report, per-scan CSV and pictures.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use bin_cloud::{Dataset, Split, StructuredCloud};
+use binpose_viz::plot::{cdf_points, LinePlot};
+use binpose_viz::Rgb;
+use nalgebra::{Matrix3, Vector3};
+use pose_metrics::{pose_errors, PoseErrors};
+use serde::Serialize;
+
+use crate::pipeline::{solve, BinSize, Detections, Estimator, SolverKind};
+use crate::render::{draw_scan, Overlay};
+
+/// The outcome of one solver on one scan.
+#[derive(Clone, Debug)]
+pub enum SolverOutcome {
+    /// A pose, its errors and its fit residual (mm).
+    Solved {
+        /// Errors against the ground truth.
+        errors: PoseErrors,
+        /// The solver's residual (mm).
+        residual_mm: f64,
+    },
+    /// No pose; why.
+    Failed(String),
+}
+
+/// One evaluated scan.
+#[derive(Clone, Debug)]
+pub struct ScanResult {
+    /// Scene folder.
+    pub scene: String,
+    /// Scan file stem.
+    pub scan_id: String,
+    /// Index of the sample in its split.
+    pub index: usize,
+    /// Detections (none when the scan could not be read or run).
+    pub detections: Option<Detections>,
+    /// Per solver, in the order asked for.
+    pub outcomes: Vec<(SolverKind, SolverOutcome)>,
+    /// Network time (resize, normalise, forward), ms.
+    pub detect_ms: f64,
+}
+
+/// Runs every scan of `split`; never stops at a bad scan (it becomes a failure with its
+/// reason). `progress` is called after each scan.
+pub fn evaluate(
+    est: &mut Estimator,
+    dataset: &Dataset,
+    split: Split,
+    solvers: &[SolverKind],
+    mut progress: impl FnMut(&ScanResult),
+) -> Vec<ScanResult> {
+    let mut results = Vec::with_capacity(dataset.len(split));
+    for (index, info) in dataset.infos(split).iter().enumerate() {
+        let scan_id = info
+            .scan_path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| format!("{index}"));
+        let mut result = ScanResult {
+            scene: info.scene.clone(),
+            scan_id,
+            index,
+            detections: None,
+            outcomes: Vec::new(),
+            detect_ms: f64::NAN,
+        };
+        let fail_all = |result: &mut ScanResult, why: String| {
+            result.outcomes = solvers
+                .iter()
+                .map(|&s| (s, SolverOutcome::Failed(why.clone())))
+                .collect();
+        };
+        let sample = match dataset.load(split, index) {
+            Ok(s) => s,
+            Err(e) => {
+                fail_all(&mut result, format!("loading: {e}"));
+                progress(&result);
+                results.push(result);
+                continue;
+            }
+        };
+        let start = Instant::now();
+        let dets = match est.detect(&sample.cloud) {
+            Ok(d) => d,
+            Err(e) => {
+                fail_all(&mut result, format!("detection: {e:#}"));
+                progress(&result);
+                results.push(result);
+                continue;
+            }
+        };
+        result.detect_ms = start.elapsed().as_secs_f64() * 1e3;
+        let size = BinSize {
+            height_mm: sample.bin_height_mm,
+            top_mm: {
+                let d = &info.bin_dimensions;
+                let (l, w) = (d.length_mm(), d.width_mm());
+                (l > 0.0 && w > 0.0).then_some([l.max(w), l.min(w)])
+            },
+        };
+        let m = &sample.transform_bin_to_camera;
+        let r_gt = Matrix3::new(
+            m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+        );
+        let t_gt = Vector3::new(m[0][3], m[1][3], m[2][3]);
+        for &solver in solvers {
+            let outcome = match solve(&dets, &size, solver) {
+                Ok(e) => {
+                    let r = e.pose.rotation.matrix();
+                    match pose_errors(&r_gt, &t_gt, r, &e.pose.translation_mm) {
+                        Ok(errors) => SolverOutcome::Solved {
+                            errors,
+                            residual_mm: e.residual_mm,
+                        },
+                        Err(err) => SolverOutcome::Failed(format!("errors: {err}")),
+                    }
+                }
+                Err(err) => SolverOutcome::Failed(format!("pose: {err:#}")),
+            };
+            result.outcomes.push((solver, outcome));
+        }
+        result.detections = Some(dets);
+        progress(&result);
+        results.push(result);
+    }
+    results
+}
+
+/// The summary of one solver over a set of scans, in the report's stable shape.
+#[derive(Clone, Debug, Serialize)]
+pub struct SolverSummary {
+    /// Mean e_TE (cm) over solved scans.
+    pub mean_ete_cm: Option<f64>,
+    /// Median e_TE (cm).
+    pub median_ete_cm: Option<f64>,
+    /// Population std of e_TE (cm).
+    pub std_ete_cm: Option<f64>,
+    /// Mean symmetric e_RE (deg).
+    pub mean_ere_deg: Option<f64>,
+    /// Median symmetric e_RE (deg).
+    pub median_ere_deg: Option<f64>,
+    /// Population std of e_RE (deg).
+    pub std_ere_deg: Option<f64>,
+    /// Scans without a pose (not in the statistics above).
+    pub failures: usize,
+    /// Largest e_TE (cm).
+    pub max_ete_cm: Option<f64>,
+    /// Largest e_RE (deg).
+    pub max_ere_deg: Option<f64>,
+    /// Fractions of all scans within (1 cm, 1 deg), (2 cm, 2 deg), (5 cm, 5 deg).
+    pub within: Vec<pose_metrics::ThresholdFraction>,
+    /// Failure reasons, `scene/scan: reason`.
+    pub failure_reasons: Vec<String>,
+    /// The full pose-metrics summary (also the non-symmetric e_RE).
+    pub summary: pose_metrics::Summary,
+}
+
+/// Per-solver records of `results` (optionally only those of `scene`).
+pub fn records(
+    results: &[ScanResult],
+    solver: SolverKind,
+    scene: Option<&str>,
+) -> Vec<pose_metrics::ScanRecord> {
+    results
+        .iter()
+        .filter(|r| scene.is_none_or(|s| s == r.scene))
+        .filter_map(|r| {
+            let (_, o) = r.outcomes.iter().find(|(s, _)| *s == solver)?;
+            Some(match o {
+                SolverOutcome::Solved { errors, .. } => {
+                    pose_metrics::ScanRecord::solved(&r.scene, &r.scan_id, *errors)
+                }
+                SolverOutcome::Failed(why) => {
+                    pose_metrics::ScanRecord::failed(&r.scene, &r.scan_id, why)
+                }
+            })
+        })
+        .collect()
+}
+
+/// Summarises records in the report's shape.
+pub fn solver_summary(recs: &[pose_metrics::ScanRecord]) -> SolverSummary {
+    let summary = pose_metrics::summarize(recs);
+    let te = summary.e_te_cm;
+    let re = summary.e_re_deg;
+    SolverSummary {
+        mean_ete_cm: te.map(|s| s.mean),
+        median_ete_cm: te.map(|s| s.median),
+        std_ete_cm: te.map(|s| s.std),
+        mean_ere_deg: re.map(|s| s.mean),
+        median_ere_deg: re.map(|s| s.median),
+        std_ere_deg: re.map(|s| s.std),
+        failures: summary.failed,
+        max_ete_cm: te.map(|s| s.max),
+        max_ere_deg: re.map(|s| s.max),
+        within: summary.within.clone(),
+        failure_reasons: recs
+            .iter()
+            .filter_map(|r| {
+                r.failure
+                    .as_ref()
+                    .map(|f| format!("{}/{}: {f}", r.scene, r.scan_id))
+            })
+            .collect(),
+        summary,
+    }
+}
+
+/// The evaluation report (`--report`): `{"split", "n", "solvers": {name: S}, "scenes": {dir:
+/// {name: S}}}` plus timing. Keep the shape stable; keys may be added.
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    /// The split evaluated.
+    pub split: String,
+    /// Number of scans.
+    pub n: usize,
+    /// Per solver over all scans.
+    pub solvers: BTreeMap<String, SolverSummary>,
+    /// Per scene, per solver.
+    pub scenes: BTreeMap<String, BTreeMap<String, SolverSummary>>,
+    /// Median network time per scan (ms, resize + normalise + forward).
+    pub median_detect_ms: Option<f64>,
+    /// The model evaluated.
+    pub model: String,
+    /// The dataset evaluated.
+    pub dataset: String,
+}
+
+/// Builds the report of `results`.
+pub fn report(
+    results: &[ScanResult],
+    split: Split,
+    solvers: &[SolverKind],
+    model: &str,
+    dataset: &str,
+) -> EvalReport {
+    let mut solver_map = BTreeMap::new();
+    for &s in solvers {
+        solver_map.insert(
+            s.name().to_string(),
+            solver_summary(&records(results, s, None)),
+        );
+    }
+    let mut scenes = BTreeMap::new();
+    let mut names: Vec<&str> = results.iter().map(|r| r.scene.as_str()).collect();
+    names.sort_unstable();
+    names.dedup();
+    for scene in names {
+        let mut per = BTreeMap::new();
+        for &s in solvers {
+            per.insert(
+                s.name().to_string(),
+                solver_summary(&records(results, s, Some(scene))),
+            );
+        }
+        scenes.insert(scene.to_string(), per);
+    }
+    let mut times: Vec<f64> = results
+        .iter()
+        .map(|r| r.detect_ms)
+        .filter(|t| t.is_finite())
+        .collect();
+    times.sort_by(f64::total_cmp);
+    EvalReport {
+        split: split.name().to_string(),
+        n: results.len(),
+        solvers: solver_map,
+        scenes,
+        median_detect_ms: times.get(times.len() / 2).copied(),
+        model: model.to_string(),
+        dataset: dataset.to_string(),
+    }
+}
+
+/// The main table: one row per solver (mean / median / std / max of both errors, threshold
+/// fractions, failures), as Markdown.
+pub fn markdown_table(report: &EvalReport) -> String {
+    let mut out = String::from(
+        "| solver | e_TE mean cm | median | std | max | e_RE mean deg | median | std | max | <1cm,1deg | <2cm,2deg | <5cm,5deg | failures |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+    for (name, s) in &report.solvers {
+        let w: Vec<String> = s
+            .within
+            .iter()
+            .map(|t| format!("{:.1}%", 100.0 * t.fraction))
+            .collect();
+        out.push_str(&format!(
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            f(s.mean_ete_cm),
+            f(s.median_ete_cm),
+            f(s.std_ete_cm),
+            f(s.max_ete_cm),
+            f(s.mean_ere_deg),
+            f(s.median_ere_deg),
+            f(s.std_ere_deg),
+            f(s.max_ere_deg),
+            w.join(" | "),
+            s.failures
+        ));
+    }
+    out
+}
+
+/// Per-scene rows (mean e_TE / e_RE per solver).
+pub fn markdown_scene_table(report: &EvalReport) -> String {
+    let solvers: Vec<&String> = report.solvers.keys().collect();
+    let mut out = String::from("| scene |");
+    for s in &solvers {
+        out.push_str(&format!(" {s} e_TE cm | {s} e_RE deg |"));
+    }
+    out.push_str(" failures |\n|---|");
+    out.push_str(&"---:|---:|".repeat(solvers.len()));
+    out.push_str("---:|\n");
+    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+    for (scene, per) in &report.scenes {
+        out.push_str(&format!("| {scene} |"));
+        let mut failures = 0;
+        for s in &solvers {
+            if let Some(x) = per.get(*s) {
+                out.push_str(&format!(" {} | {} |", f(x.mean_ete_cm), f(x.mean_ere_deg)));
+                failures = failures.max(x.failures);
+            }
+        }
+        out.push_str(&format!(" {failures} |\n"));
+    }
+    out
+}
+
+/// Per-scan CSV: `scene,scan_id,solver,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,detect_ms,failure`.
+pub fn scans_csv(results: &[ScanResult]) -> String {
+    let mut out = String::from(
+        "scene,scan_id,solver,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,detect_ms,failure\n",
+    );
+    let q = |s: &str| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s.to_string()
+        }
+    };
+    for r in results {
+        for (solver, o) in &r.outcomes {
+            match o {
+                SolverOutcome::Solved {
+                    errors,
+                    residual_mm,
+                } => out.push_str(&format!(
+                    "{},{},{},{:.4},{:.4},{:.4},{:.3},{:.2},\n",
+                    q(&r.scene),
+                    q(&r.scan_id),
+                    solver.name(),
+                    errors.e_te_cm,
+                    errors.e_re_deg,
+                    errors.e_re_nosym_deg,
+                    residual_mm,
+                    r.detect_ms
+                )),
+                SolverOutcome::Failed(why) => out.push_str(&format!(
+                    "{},{},{},,,,,{:.2},{}\n",
+                    q(&r.scene),
+                    q(&r.scan_id),
+                    solver.name(),
+                    r.detect_ms,
+                    q(why)
+                )),
+            }
+        }
+    }
+    out
+}
+
+/// Error CDF charts (e_TE and e_RE, one curve per solver) as two PNGs in `dir`.
+pub fn write_cdf_plots(results: &[ScanResult], solvers: &[SolverKind], dir: &Path) -> Result<()> {
+    for (file, title, label, pick) in [
+        ("cdf_ete.png", "translation error CDF", "e_TE (cm)", 0usize),
+        ("cdf_ere.png", "rotation error CDF", "e_RE (deg)", 1usize),
+    ] {
+        let mut plot = LinePlot::new(title, label, "fraction of scans");
+        for &s in solvers {
+            let values: Vec<f64> = results
+                .iter()
+                .filter_map(|r| match r.outcomes.iter().find(|(k, _)| *k == s) {
+                    Some((_, SolverOutcome::Solved { errors, .. })) => Some(if pick == 0 {
+                        errors.e_te_cm
+                    } else {
+                        errors.e_re_deg
+                    }),
+                    _ => None,
+                })
+                .collect();
+            plot = plot.with_series(s.name(), cdf_points(&values));
+        }
+        plot.render(640, 400)?.save_png(&dir.join(file))?;
+    }
+    Ok(())
+}
+
+/// Index into `results` of the worst and the median scan by `solver`'s e_TE (solved scans).
+pub fn worst_and_median(results: &[ScanResult], solver: SolverKind) -> Option<(usize, usize)> {
+    let mut solved: Vec<(usize, f64)> = results
+        .iter()
+        .enumerate()
+        .filter_map(
+            |(i, r)| match r.outcomes.iter().find(|(k, _)| *k == solver) {
+                Some((_, SolverOutcome::Solved { errors, .. })) => Some((i, errors.e_te_cm)),
+                _ => None,
+            },
+        )
+        .collect();
+    if solved.is_empty() {
+        return None;
+    }
+    solved.sort_by(|a, b| a.1.total_cmp(&b.1));
+    Some((solved[solved.len() - 1].0, solved[solved.len() / 2].0))
+}
+
+/// The depth image of a scan with the ground-truth edges (green) and the predicted top-4
+/// segments (magenta).
+pub fn draw_comparison(
+    cloud: &StructuredCloud,
+    gt_segments_mm: &[[f64; 6]],
+    dets: &Detections,
+    caption: &str,
+    path: &Path,
+) -> Result<()> {
+    let top4: Vec<[f64; 6]> = dets.segments_mm.iter().take(4).copied().collect();
+    let img = draw_scan(
+        cloud,
+        &[
+            Overlay {
+                segments_mm: gt_segments_mm,
+                color: Rgb::GREEN,
+                thickness: 2,
+            },
+            Overlay {
+                segments_mm: &top4,
+                color: Rgb::MAGENTA,
+                thickness: 1,
+            },
+        ],
+        caption,
+    )?;
+    img.save_png(path)?;
+    Ok(())
+}

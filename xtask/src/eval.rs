@@ -1,0 +1,195 @@
+//! `cargo xtask eval`: the trained model on a dataset split, both pose solvers side by side.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use bin_cloud::{Dataset, Split};
+use binpose::evaluate::{
+    draw_comparison, evaluate, markdown_scene_table, markdown_table, report, scans_csv,
+    worst_and_median, write_cdf_plots, SolverOutcome,
+};
+use binpose::model::default_model_dir;
+use binpose::pipeline::{Estimator, SolverKind};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::defaults::{ensure_default_dataset, DEFAULT_DATASET_DIR};
+
+/// Which solvers to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SolverChoice {
+    /// The paper's procedure.
+    Paper,
+    /// The robust solver.
+    Robust,
+    /// Both, side by side.
+    Both,
+}
+
+/// Arguments of `cargo xtask eval`.
+///
+/// Runs detection and pose estimation on every scan of a split and prints the pose-metrics
+/// table (mean, median, std, max of e_TE in cm and e_RE in degrees, threshold fractions),
+/// overall and per scene. Writes the JSON report, a per-scan CSV, error CDFs and pictures of
+/// the worst and the median scan to the output folder. Scans that cannot be processed are
+/// failures with their reason, counted and never averaged into the errors.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Split to evaluate.
+    #[arg(long, default_value = "test", value_parser = ["train", "val", "test"])]
+    pub split: String,
+    /// dataset.json of a dataset in the published layout (default: the synthetic dataset under
+    /// data/synth, generated if absent).
+    #[arg(long, requires = "lines_dir")]
+    pub dataset: Option<PathBuf>,
+    /// Folder of the bin_NNN.txt line annotations (with --dataset).
+    #[arg(long)]
+    pub lines_dir: Option<PathBuf>,
+    /// Model bundle (default: the shipped model, fixtures/models/letr3d-cpu).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Pose solver(s).
+    #[arg(long, value_enum, default_value_t = SolverChoice::Both)]
+    pub solver: SolverChoice,
+    /// Where to write the JSON report (default: OUT/report.json).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Output folder for the CSV and pictures (default: target/eval/SPLIT).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+fn split_of(name: &str) -> Split {
+    match name {
+        "train" => Split::Train,
+        "val" => Split::Val,
+        _ => Split::Test,
+    }
+}
+
+/// Runs `cargo xtask eval`.
+pub fn run(args: EvalArgs) -> Result<()> {
+    let split = split_of(&args.split);
+    let (json, lines) = match (&args.dataset, &args.lines_dir) {
+        (Some(d), Some(l)) => (d.clone(), l.clone()),
+        _ => {
+            let root = crate::repo_root().join(DEFAULT_DATASET_DIR);
+            ensure_default_dataset(&root)?;
+            (root.join("dataset.json"), root.join("lines"))
+        }
+    };
+    let dataset = Dataset::open(&json, &lines).with_context(|| {
+        format!(
+            "opening dataset {} (lines {})",
+            json.display(),
+            lines.display()
+        )
+    })?;
+    let model_path = args.model.clone().unwrap_or_else(default_model_dir);
+    let mut est = Estimator::load(&model_path)?;
+    let solvers: Vec<SolverKind> = match args.solver {
+        SolverChoice::Paper => vec![SolverKind::Paper],
+        SolverChoice::Robust => vec![SolverKind::Robust],
+        SolverChoice::Both => vec![SolverKind::Paper, SolverKind::Robust],
+    };
+    let n = dataset.len(split);
+    if n == 0 {
+        anyhow::bail!("{}: the {} split is empty", json.display(), args.split);
+    }
+    let out_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| crate::repo_root().join("target/eval").join(&args.split));
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+
+    let bar = ProgressBar::new(n as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "eval {bar:40} {pos}/{len} scans ({per_sec}, eta {eta}) {msg}",
+        )
+        .context("progress template")?,
+    );
+    let results = evaluate(&mut est, &dataset, split, &solvers, |r| {
+        bar.inc(1);
+        if let Some((_, SolverOutcome::Failed(why))) = r
+            .outcomes
+            .iter()
+            .find(|(_, o)| matches!(o, SolverOutcome::Failed(_)))
+        {
+            bar.println(format!("{}/{}: {why}", r.scene, r.scan_id));
+        }
+    });
+    bar.finish_and_clear();
+
+    let rep = report(
+        &results,
+        split,
+        &solvers,
+        &model_path.display().to_string(),
+        &json.display().to_string(),
+    );
+    println!(
+        "{} split: {} scans, model {}\n",
+        args.split,
+        rep.n,
+        model_path.display()
+    );
+    println!("{}", markdown_table(&rep));
+    println!("per scene (mean):\n\n{}", markdown_scene_table(&rep));
+    if let Some(ms) = rep.median_detect_ms {
+        println!("median network time per scan: {ms:.1} ms");
+    }
+
+    let report_path = args
+        .report
+        .clone()
+        .unwrap_or_else(|| out_dir.join("report.json"));
+    write_file(&report_path, &serde_json::to_string_pretty(&rep)?)?;
+    write_file(&out_dir.join("scans.csv"), &scans_csv(&results))?;
+    write_file(
+        &out_dir.join("summary.md"),
+        &format!("{}\n{}", markdown_table(&rep), markdown_scene_table(&rep)),
+    )?;
+    write_cdf_plots(&results, &solvers, &out_dir)?;
+    let best = *solvers.last().unwrap_or(&SolverKind::Paper);
+    if let Some((worst, median)) = worst_and_median(&results, best) {
+        for (tag, i) in [("worst", worst), ("median", median)] {
+            let r = &results[i];
+            let Some(dets) = &r.detections else { continue };
+            let sample = dataset.load(split, r.index)?;
+            let e = r.outcomes.iter().find_map(|(k, o)| match o {
+                SolverOutcome::Solved { errors, .. } if *k == best => Some(*errors),
+                _ => None,
+            });
+            let caption = match e {
+                Some(e) => format!(
+                    "{}/{} {}: {:.1} cm {:.1} deg",
+                    r.scene,
+                    r.scan_id,
+                    best.name(),
+                    e.e_te_cm,
+                    e.e_re_deg
+                ),
+                None => format!("{}/{}", r.scene, r.scan_id),
+            };
+            draw_comparison(
+                &sample.cloud,
+                &sample.segments_camera_mm,
+                dets,
+                &caption,
+                &out_dir.join(format!("{tag}_scan.png")),
+            )?;
+        }
+    }
+    println!(
+        "\nreport {}\nper-scan CSV, CDFs and worst/median pictures in {}",
+        report_path.display(),
+        out_dir.display()
+    );
+    Ok(())
+}
+
+fn write_file(path: &Path, text: &str) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
