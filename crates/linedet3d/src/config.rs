@@ -28,6 +28,11 @@ pub struct LetrConfig {
     pub num_stages: usize,
     /// Learning rate of the backbone; 0 freezes the whole backbone (as the reference).
     pub lr_backbone: f64,
+    /// First trained backbone stage (0 = stem, 1 = `layer1`, ...), this crate's own field.
+    /// `None` follows the reference: stages from `layer2` train when `lr_backbone > 0` (the
+    /// stem and `layer1` stay as pretrained), none otherwise. A backbone trained from scratch
+    /// needs `Some(0)`.
+    pub backbone_train_from_stage: Option<usize>,
     /// Dilation in the last stage (DC5); not supported, must be false.
     pub dilation: bool,
     /// Positional encoding; only `sine` is supported.
@@ -86,6 +91,7 @@ impl Default for LetrConfig {
             backbone_width: 64,
             num_stages: 4,
             lr_backbone: 1e-5,
+            backbone_train_from_stage: None,
             dilation: false,
             position_embedding: "sine".to_string(),
             layer1_num: 3,
@@ -128,9 +134,12 @@ impl LetrConfig {
     /// The CPU preset: 96 x 128 (height x width) input, BasicBlock ResNet (ResNet-18 topology)
     /// of widths 16/32/64 with the fourth stage dropped (stride 16, 6 x 8 tokens), d = 64,
     /// 2 + 2 layers, FFN 256, 4 heads, 4 queries; the fine stage reads `layer2` (stride 8).
+    /// The backbone trains from the stem on (`backbone_train_from_stage: Some(0)`), since
+    /// there is no pretrained network of this width.
     /// `docs/presets.md` records the measurements that chose it.
     pub fn cpu() -> Self {
         Self {
+            backbone_train_from_stage: Some(0),
             backbone: "resnet18".to_string(),
             backbone_width: 16,
             num_stages: 3,

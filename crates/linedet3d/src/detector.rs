@@ -183,6 +183,7 @@ mod tests {
             second_dim_feedforward: 16,
             enc_layers: 1,
             second_enc_layers: 1,
+            backbone_train_from_stage: None,
             ..LetrConfig::cpu()
         }
     }
@@ -258,6 +259,14 @@ mod tests {
             .iter()
             .all(|n| !n.contains("body.conv1") && !n.contains("body.layer1.")));
         assert!(bb.iter().any(|n| n.contains("body.layer2.0.conv1.weight")));
+        // Trained from scratch, as the CPU preset: the stem trains too.
+        cfg.backbone_train_from_stage = Some(0);
+        let g = param_groups(&vm, &cfg, 2).unwrap();
+        assert!(g
+            .backbone
+            .iter()
+            .any(|(n, _)| n == "letr.backbone.0.body.conv1.weight"));
+        assert!(g.backbone.iter().all(|(n, _)| !n.contains(".bn")));
     }
 
     #[test]

@@ -195,10 +195,10 @@ pub fn backbone_config(cfg: &LetrConfig) -> Result<BackboneConfig> {
         base_width: cfg.backbone_width,
         num_stages: cfg.num_stages,
         // The reference trains layer2..layer4 when lr_backbone > 0 and nothing otherwise.
-        train_from_stage: if cfg.lr_backbone > 0.0 {
-            2
-        } else {
-            cfg.num_stages + 1
+        train_from_stage: match cfg.backbone_train_from_stage {
+            Some(s) => s,
+            None if cfg.lr_backbone > 0.0 => 2,
+            None => cfg.num_stages + 1,
         },
     })
 }
