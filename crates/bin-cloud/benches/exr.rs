@@ -4,7 +4,7 @@
 use std::hint::black_box;
 
 use bin_cloud::normalize::Normalization;
-use bin_cloud::{read_exr, write_exr, ExrWriteOptions, StructuredCloud};
+use bin_cloud::{read_exr, write_exr, ExrCompression, ExrWriteOptions, StructuredCloud};
 use criterion::{criterion_group, criterion_main, Criterion};
 
 fn synthetic_scan(width: usize, height: usize) -> StructuredCloud {
@@ -52,9 +52,36 @@ fn bench_exr(c: &mut Criterion) {
     });
     let mut group = c.benchmark_group("write_exr");
     group.sample_size(10);
-    let path = dir.path().join("write_full.exr");
-    group.bench_function("f32_zip_2064x1544", |b| {
-        b.iter(|| write_exr(&path, black_box(&full), &ExrWriteOptions::default()).unwrap())
+    let small = synthetic_scan(516, 386);
+    for (name, cloud, compression) in [
+        ("f32_zip_516x386", &small, ExrCompression::Zip16),
+        ("f32_zip_2064x1544", &full, ExrCompression::Zip16),
+        ("f32_none_2064x1544", &full, ExrCompression::None),
+    ] {
+        let path = dir.path().join(format!("write_{name}.exr"));
+        let opts = ExrWriteOptions {
+            compression,
+            ..Default::default()
+        };
+        group.bench_function(name, |b| {
+            b.iter(|| write_exr(&path, black_box(cloud), &opts).unwrap())
+        });
+    }
+    let path = dir.path().join("none_2064x1544.exr");
+    write_exr(
+        &path,
+        &full,
+        &ExrWriteOptions {
+            compression: ExrCompression::None,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    group.finish();
+    let mut group = c.benchmark_group("read_exr");
+    group.sample_size(10);
+    group.bench_function("f32_none_2064x1544", |b| {
+        b.iter(|| black_box(read_exr(black_box(&path)).unwrap()))
     });
     group.finish();
 }

@@ -157,3 +157,45 @@ fn empty_cloud_cannot_be_written() {
     );
     assert!(matches!(err, Err(CloudError::InvalidArgument(_))));
 }
+
+#[test]
+fn lossy_compressions_round_trip_within_their_precision() {
+    let dir = tempfile::tempdir().unwrap();
+    // Smooth and without missing points: B44 quantises 4x4 blocks relative to their range.
+    let pts = (0..33 * 20)
+        .map(|i| {
+            [
+                (i % 33) as f32 * 2.0 - 30.0,
+                (i / 33) as f32 * 1.5 - 15.0,
+                800.0 + (i % 33) as f32 * 0.5,
+            ]
+        })
+        .collect();
+    let cloud = StructuredCloud::new(33, 20, pts).unwrap();
+    for (compression, sample, rel, abs) in [
+        (ExrCompression::Pxr24, SampleType::F32, 1e-4f32, 0.0f32),
+        (ExrCompression::B44, SampleType::F16, 1e-2, 4.0),
+        (ExrCompression::B44a, SampleType::F16, 1e-2, 4.0),
+        // B44 leaves f32 channels uncompressed: exact.
+        (ExrCompression::B44, SampleType::F32, 0.0, 0.0),
+    ] {
+        let path = dir.path().join(format!("{compression:?}_{sample:?}.exr"));
+        let opts = ExrWriteOptions {
+            channels: ChannelLayout::Xyz,
+            sample,
+            compression,
+        };
+        write_exr(&path, &cloud, &opts).unwrap();
+        let loaded = read_exr(&path).unwrap();
+        assert_eq!(loaded.sample, sample);
+        for (a, b) in loaded.cloud.points().iter().zip(cloud.points()) {
+            for k in 0..3 {
+                let tol = rel * b[k].abs() + abs;
+                assert!(
+                    (a[k] - b[k]).abs() <= tol,
+                    "{compression:?} {sample:?}: {a:?} vs {b:?}"
+                );
+            }
+        }
+    }
+}
