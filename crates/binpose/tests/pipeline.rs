@@ -1,0 +1,127 @@
+//! The scan -> pose pipeline on a tiny untrained network: bundle loading, input preparation,
+//! detection in millimetres, both solvers, and clear errors for mismatched bundles.
+
+use std::path::Path;
+
+use bin_cloud::{Normalization, StructuredCloud};
+use binpose::model::{ModelCard, MODEL_FORMAT};
+use binpose::pipeline::{solve, BinSize, Estimator, SolverKind};
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use linedet3d::{Detector, DropoutRng, LetrConfig};
+
+fn tiny_config() -> LetrConfig {
+    let mut cfg = LetrConfig::cpu();
+    cfg.hidden_dim = 16;
+    cfg.second_hidden_dim = 16;
+    cfg.dim_feedforward = 32;
+    cfg.nheads = 2;
+    cfg.enc_layers = 1;
+    cfg.dec_layers = 1;
+    cfg.backbone_width = 8;
+    cfg.input_width = 64;
+    cfg.input_height = 48;
+    cfg
+}
+
+fn write_bundle(dir: &Path, cfg: &LetrConfig) {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    Detector::new(cfg, 1, &DropoutRng::default(), vb).unwrap();
+    linedet3d::checkpoint::save_safetensors(&varmap, &dir.join("model.safetensors")).unwrap();
+    let card = ModelCard {
+        format: MODEL_FORMAT.to_string(),
+        stage: 1,
+        config: cfg.clone(),
+        normalization: Normalization::new([0.0, 0.0, 1200.0], [300.0, 250.0, 400.0]).unwrap(),
+        training: serde_json::Value::Null,
+    };
+    card.write(&dir.join("model.json")).unwrap();
+}
+
+/// A tilted plane of points in front of the camera, 160 x 120.
+fn plane_cloud() -> StructuredCloud {
+    let (w, h) = (160usize, 120usize);
+    let mut pts = vec![[0.0f32; 3]; w * h];
+    for v in 0..h {
+        for u in 0..w {
+            let z = 1100.0 + 0.5 * v as f32;
+            pts[v * w + u] = [
+                (u as f32 - 80.0) / 150.0 * z,
+                (v as f32 - 60.0) / 150.0 * z,
+                z,
+            ];
+        }
+    }
+    StructuredCloud::new(w, h, pts).unwrap()
+}
+
+#[test]
+fn untrained_bundle_runs_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config();
+    write_bundle(dir.path(), &cfg);
+    let mut est = Estimator::load(dir.path()).unwrap();
+    let cloud = plane_cloud();
+    let x = est.input_tensor(&cloud).unwrap();
+    assert_eq!(x.dims(), &[1, 3, 48, 64]);
+    let dets = est.detect(&cloud).unwrap();
+    assert_eq!(dets.segments_mm.len(), cfg.num_queries);
+    assert!(
+        dets.scores.windows(2).all(|w| w[0] >= w[1]),
+        "sorted by score"
+    );
+    assert!(dets.scores.iter().all(|s| (0.0..=1.0).contains(s)));
+    // Outputs are mapped back to mm: an untrained net predicts near the normalisation mean.
+    for s in &dets.segments_mm {
+        assert!(s[2] > 0.0 && s[2] < 5000.0, "{s:?}");
+    }
+    let size = BinSize {
+        height_mm: 200.0,
+        top_mm: Some([600.0, 400.0]),
+    };
+    for solver in [SolverKind::Paper, SolverKind::Robust] {
+        // An untrained network may give degenerate segments: either a pose or a typed error,
+        // never a panic.
+        if let Ok(e) = solve(&dets, &size, solver) {
+            let r = e.pose.rotation.matrix();
+            assert!((r.determinant() - 1.0).abs() < 1e-6);
+        }
+    }
+    // Every query of the same network on the same scan gives the same answer.
+    let again = est.detect(&cloud).unwrap();
+    assert_eq!(again.segments_mm, dets.segments_mm);
+}
+
+#[test]
+fn empty_scan_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    write_bundle(dir.path(), &tiny_config());
+    let mut est = Estimator::load(dir.path()).unwrap();
+    let err = est.detect(&StructuredCloud::zeros(40, 30)).unwrap_err();
+    assert!(format!("{err:#}").contains("no valid points"));
+}
+
+#[test]
+fn mismatched_bundle_names_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config();
+    write_bundle(dir.path(), &cfg);
+    // The card now claims a wider transformer than the weights hold.
+    let mut card = ModelCard::read(&dir.path().join("model.json")).unwrap();
+    card.config.hidden_dim = 32;
+    card.config.second_hidden_dim = 32;
+    card.write(&dir.path().join("model.json")).unwrap();
+    let err = match Estimator::load(dir.path()) {
+        Ok(_) => panic!("a mismatched checkpoint must not load"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("model.safetensors"), "{err}");
+
+    let missing = tempfile::tempdir().unwrap();
+    let err = match Estimator::load(&missing.path().join("nothing")) {
+        Ok(_) => panic!("a missing model must not load"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("nothing"), "{err}");
+}
