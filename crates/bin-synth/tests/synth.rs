@@ -600,3 +600,17 @@ fn small_scene_statistics_snapshot() {
     });
     insta::assert_yaml_snapshot!(summary);
 }
+
+#[test]
+fn rows_in_parallel_give_the_serial_scan() {
+    let cfg = small_config(128, 96);
+    let grid = PixelGrid::full(&cfg.intrinsics);
+    let scene = sample_scene(&cfg, 77, 11, None);
+    let serial = (0..20u64)
+        .find_map(|s| render_view(&scene, &cfg, &grid, s, false).unwrap())
+        .unwrap();
+    let parallel = render_view(&scene, &cfg, &grid, serial.scan_seed, true)
+        .unwrap()
+        .unwrap();
+    assert_eq!(serial, parallel);
+}
