@@ -15,9 +15,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// The default dataset's folder, relative to the repository root (git-ignored).
 pub const DEFAULT_DATASET_DIR: &str = "data/synth";
 /// Validation scenes.
-pub const VAL_SCENES: u32 = 4;
+pub const VAL_SCENES: u32 = 5;
 /// Test scenes.
-pub const TEST_SCENES: u32 = 8;
+pub const TEST_SCENES: u32 = 5;
 /// Views per scene.
 pub const VIEWS: u32 = 20;
 /// Master seed.
