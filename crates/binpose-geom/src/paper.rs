@@ -26,17 +26,33 @@ pub const PARALLEL_RATIO: f64 = 1e-9;
 /// for exact ties the reference itself is not deterministic across machines; this is the
 /// ordering it produces when its sort is stable. Scores must be finite.
 pub fn top_k_by_score(scores: &[f64], k: usize) -> Vec<usize> {
-    let mut idx: Vec<usize> = (0..scores.len()).collect();
     // (score, index) descending: equal scores keep the higher index first.
-    idx.sort_unstable_by(|&a, &b| {
-        let (sa, sb) = (
-            scores.get(a).copied().unwrap_or(f64::NAN),
-            scores.get(b).copied().unwrap_or(f64::NAN),
-        );
-        sb.total_cmp(&sa).then(b.cmp(&a))
-    });
-    idx.truncate(k);
-    idx
+    let before = |a: usize, sa: f64, b: usize, sb: f64| sa.total_cmp(&sb).then(a.cmp(&b)).is_gt();
+    if k >= scores.len() {
+        let mut idx: Vec<usize> = (0..scores.len()).collect();
+        idx.sort_unstable_by(|&a, &b| {
+            let (sa, sb) = (
+                scores.get(a).copied().unwrap_or(f64::NAN),
+                scores.get(b).copied().unwrap_or(f64::NAN),
+            );
+            sb.total_cmp(&sa).then(b.cmp(&a))
+        });
+        return idx;
+    }
+    // Few kept out of many: one pass with insertion into the short best-first list.
+    let mut best: Vec<(usize, f64)> = Vec::with_capacity(k + 1);
+    for (i, &s) in scores.iter().enumerate() {
+        if best.len() == k && best.last().is_some_and(|&(j, sj)| !before(i, s, j, sj)) {
+            continue;
+        }
+        let pos = best
+            .iter()
+            .position(|&(j, sj)| before(i, s, j, sj))
+            .unwrap_or(best.len());
+        best.insert(pos, (i, s));
+        best.truncate(k);
+    }
+    best.into_iter().map(|(i, _)| i).collect()
 }
 
 /// Positions `0..lengths.len()` sorted by length ascending, equal lengths in index order

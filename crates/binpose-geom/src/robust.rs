@@ -227,63 +227,89 @@ fn weighted_plane(points: &[(Point3<f64>, f64)]) -> Option<Plane> {
     })
 }
 
-/// Step 1: the top plane by consensus over segment pairs, refitted by IRLS.
-fn consensus_plane(cands: &[Cand], cfg: &RobustConfig) -> Result<Plane, GeomError> {
+/// A plane a bin height nearer the camera than the best-supported one replaces it (it is the
+/// rim, the other the bottom edges) when its support is at least this fraction of the best's.
+const RIM_MIN_SUPPORT: f64 = 0.3;
+
+/// The last reweighting iterations are plain least squares over the inliers.
+const FINAL_LS_ITERATIONS: usize = 2;
+
+/// Number of distinct plane hypotheses whose rectangle fits are compared.
+const PLANE_HYPOTHESES: usize = 6;
+
+/// Step 1: plane hypotheses by consensus over segment pairs, best supported first, each
+/// refitted by IRLS; at most [`PLANE_HYPOTHESES`], pairwise distinct (normals more than 5
+/// degrees apart or origins off each other's plane).
+fn consensus_planes(cands: &[Cand], cfg: &RobustConfig) -> Result<Vec<Plane>, GeomError> {
     let tol = cfg.plane_tolerance_mm;
+    let on = |pl: &Plane, c: &Cand| {
+        pl.distance(&c.seg.p1).abs() < tol && pl.distance(&c.seg.p2).abs() < tol
+    };
     let support = |pl: &Plane| -> (f64, f64) {
         let mut s = 0.0;
         let mut sq = 0.0;
-        for c in cands {
-            let d1 = pl.distance(&c.seg.p1);
-            let d2 = pl.distance(&c.seg.p2);
-            if d1.abs() < tol && d2.abs() < tol {
-                s += c.weight * c.length;
-                sq += c.weight * (d1 * d1 + d2 * d2);
-            }
+        for c in cands.iter().filter(|c| on(pl, c)) {
+            let (d1, d2) = (pl.distance(&c.seg.p1), pl.distance(&c.seg.p2));
+            s += c.weight * c.length;
+            sq += c.weight * (d1 * d1 + d2 * d2);
         }
         (s, sq)
     };
-    let mut best: Option<(f64, f64, Plane)> = None;
+    let mut hyps: Vec<(f64, f64, Plane)> = Vec::new();
     for (i, a) in cands.iter().enumerate() {
         for b in cands.iter().skip(i + 1) {
-            let Some(pl) = plane_from_pair(&a.seg, &b.seg) else {
-                continue;
-            };
-            let (s, sq) = support(&pl);
-            let better = match &best {
-                None => true,
-                Some((bs, bsq, _)) => {
-                    s > *bs * (1.0 + 1e-9) || (s >= *bs * (1.0 - 1e-9) && sq < *bsq)
-                }
-            };
-            if better {
-                best = Some((s, sq, pl));
+            if let Some(pl) = plane_from_pair(&a.seg, &b.seg) {
+                let (s, sq) = support(&pl);
+                hyps.push((s, sq, pl));
             }
         }
     }
-    let Some((_, _, mut plane)) = best else {
+    if hyps.is_empty() {
         return Err(GeomError::NoPlane {
             reason: "no two segments span a plane".to_string(),
         });
+    }
+    hyps.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.total_cmp(&y.1)));
+    let refine = |mut plane: Plane| {
+        for it in 0..cfg.iterations {
+            let final_ls = it + FINAL_LS_ITERATIONS >= cfg.iterations;
+            let pts: Vec<(Point3<f64>, f64)> = cands
+                .iter()
+                .filter(|c| on(&plane, c))
+                .flat_map(|c| {
+                    [c.seg.p1, c.seg.p2].into_iter().map(move |p| {
+                        let d = plane.distance(&p);
+                        (p, if final_ls { 1.0 } else { cauchy(d, tol / 2.0) })
+                    })
+                })
+                .collect();
+            match weighted_plane(&pts) {
+                Some(p) => plane = p,
+                None => break,
+            }
+        }
+        plane
     };
-    for _ in 0..cfg.iterations {
-        let pts: Vec<(Point3<f64>, f64)> = cands
-            .iter()
-            .filter(|c| {
-                plane.distance(&c.seg.p1).abs() < tol && plane.distance(&c.seg.p2).abs() < tol
-            })
-            .flat_map(|c| {
-                [c.seg.p1, c.seg.p2]
-                    .into_iter()
-                    .map(move |p| (p, c.weight * cauchy(plane.distance(&p), tol / 2.0)))
-            })
-            .collect();
-        match weighted_plane(&pts) {
-            Some(p) => plane = p,
-            None => break,
+    let cos_limit = 5f64.to_radians().cos();
+    let mut out: Vec<Plane> = Vec::new();
+    for (_, _, pl) in hyps {
+        if out.len() >= PLANE_HYPOTHESES {
+            break;
+        }
+        let duplicate = out.iter().any(|q| {
+            q.normal.dot(&pl.normal).abs() > cos_limit && q.distance(&pl.origin).abs() < tol
+        });
+        if !duplicate {
+            let refined = refine(pl);
+            if !out.iter().any(|q| {
+                q.normal.dot(&refined.normal).abs() > cos_limit
+                    && q.distance(&refined.origin).abs() < tol
+            }) {
+                out.push(refined);
+            }
         }
     }
-    Ok(plane)
+    Ok(out)
 }
 
 /// A segment projected into the plane's 2D frame.
@@ -428,7 +454,21 @@ fn best_centre_coord(segs: &[(Seg2, usize)], axis: usize, r: &Rect, scale: f64) 
 
 /// Damped Gauss-Newton with Cauchy reweighting of centre and angle to the side distances.
 fn refine_rect(segs: &[(Seg2, usize)], mut r: Rect, scale: f64, iterations: usize) -> Rect {
-    for _ in 0..iterations {
+    for it in 0..iterations {
+        // Cauchy weights first, then plain least squares over the inliers: unequal weights on
+        // the corner endpoints would let the angle's error leak into the centre.
+        let final_ls = it + FINAL_LS_ITERATIONS >= iterations;
+        let weight = |res: f64| {
+            if final_ls {
+                if res.abs() < scale {
+                    1.0
+                } else {
+                    0.0
+                }
+            } else {
+                cauchy(res, scale / 2.0)
+            }
+        };
         let axes = r.axes();
         let mut h = Matrix3::zeros();
         let mut g = Vector3::zeros();
@@ -446,9 +486,25 @@ fn refine_rect(segs: &[(Seg2, usize)], mut r: Rect, scale: f64, iterations: usiz
                     -axes[0] * sign
                 };
                 let jac = Vector3::new(-n.x, -n.y, dn.dot(&(p - r.centre)));
-                let w = s.weight * cauchy(res, scale / 2.0);
+                let w = weight(res);
                 h += jac * jac.transpose() * w;
                 g += jac * (w * res);
+                // An endpoint near a corner also fixes the centre along the side; endpoints of
+                // partial segments (far from the corner) are left out.
+                let along_sign = if q[*ax] >= 0.0 { 1.0 } else { -1.0 };
+                let m = axes[*ax] * along_sign;
+                let res_c = m.dot(&(p - r.centre)) - r.half[*ax];
+                if res_c.abs() < scale {
+                    let dm = if *ax == 0 {
+                        axes[1] * along_sign
+                    } else {
+                        -axes[0] * along_sign
+                    };
+                    let jac_c = Vector3::new(-m.x, -m.y, dm.dot(&(p - r.centre)));
+                    let w_c = weight(res_c);
+                    h += jac_c * jac_c.transpose() * w_c;
+                    g += jac_c * (w_c * res_c);
+                }
             }
         }
         // Damping keeps an unconstrained direction (e.g. no side across an axis) in place.
@@ -558,7 +614,50 @@ pub fn robust_pose_from_segments(
         }
     }
 
-    let plane = consensus_plane(&all, config)?;
+    let planes = consensus_planes(&all, config)?;
+    let mut fits: Vec<(f64, Plane, RobustFit)> = Vec::new();
+    let mut last_err = None;
+    for plane in planes {
+        match fit_in_plane(&all, &plane, bin_height_mm, top_size_mm, config) {
+            Ok((support, fit)) => fits.push((support, plane, fit)),
+            Err(e) => last_err = Some(e),
+        }
+    }
+    let best = fits.iter().enumerate().max_by(|(_, a), (_, b)| {
+        a.0.total_cmp(&b.0)
+            .then(b.2.residual_mm.total_cmp(&a.2.residual_mm))
+    });
+    let Some((best_i, (best_support, best_plane, _))) = best else {
+        return Err(last_err.unwrap_or(GeomError::NoPlane {
+            reason: "no plane hypothesis".to_string(),
+        }));
+    };
+    // The bin's bottom edges lie a bin height behind its top, in a parallel plane. Of two such
+    // hypotheses the one nearer the camera (along the normal, which points at the camera) is the
+    // rim, when it is reasonably supported.
+    let cos_limit = 5f64.to_radians().cos();
+    let height_tol = (2.0 * config.plane_tolerance_mm).max(0.15 * bin_height_mm);
+    let rim = fits.iter().enumerate().find(|(i, (support, plane, _))| {
+        *i != best_i
+            && plane.normal.dot(&best_plane.normal) > cos_limit
+            && (best_plane.distance(&plane.origin) - bin_height_mm).abs() < height_tol
+            && *support >= RIM_MIN_SUPPORT * best_support
+    });
+    let chosen = rim.map_or(best_i, |(i, _)| i);
+    let (_, _, fit) = fits.swap_remove(chosen);
+    Ok(fit)
+}
+
+/// Steps 2-4 in one plane: the rectangle fit and the pose; also the fit's support (score x
+/// length of the segments on the rectangle) by which plane hypotheses are compared.
+fn fit_in_plane(
+    all: &[Cand],
+    plane: &Plane,
+    bin_height_mm: f64,
+    top_size_mm: Option<[f64; 2]>,
+    config: &RobustConfig,
+) -> Result<(f64, RobustFit), GeomError> {
+    let plane = *plane;
     let tol = config.plane_tolerance_mm;
     // In-plane basis: u the camera x axis projected into the plane (or camera y).
     let n = plane.normal;
@@ -661,6 +760,11 @@ pub fn robust_pose_from_segments(
         }
     }
     inliers.sort_unstable();
+    let support: f64 = all
+        .iter()
+        .filter(|c| inliers.contains(&c.index))
+        .map(|c| c.weight * c.length)
+        .sum();
     let residual_mm = if count > 0 {
         (sq / count as f64).sqrt()
     } else {
@@ -680,12 +784,15 @@ pub fn robust_pose_from_segments(
     let c3 = plane.origin + u * rect.centre.x + v * rect.centre.y;
     let translation_mm = c3.coords - z * (bin_height_mm / 2.0);
     let top_size_mm = [2.0 * rect.half[long_axis], 2.0 * rect.half[1 - long_axis]];
-    Ok(RobustFit {
-        pose: Pose::new(rotation, translation_mm),
-        residual_mm,
-        inliers,
-        top_size_mm,
-    })
+    Ok((
+        support,
+        RobustFit {
+            pose: Pose::new(rotation, translation_mm),
+            residual_mm,
+            inliers,
+            top_size_mm,
+        },
+    ))
 }
 
 /// [`robust_pose_from_segments`] with the bin's full dimensions.

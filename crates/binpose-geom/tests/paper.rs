@@ -289,3 +289,15 @@ fn translation_uses_half_the_height() {
     assert!(((b.translation_mm - a.translation_mm) - Vector3::new(0.0, 0.0, 100.0)).norm() < 1e-9);
     let _ = Point3::<f64>::origin();
 }
+
+proptest! {
+    /// The one-pass selection equals a full stable sort, ties included.
+    #[test]
+    fn top_k_matches_a_stable_sort(scores in prop::collection::vec(prop::sample::select(vec![0.1f64, 0.5, 0.5, 0.9, 0.25]), 0..30), k in 0usize..8) {
+        let mut idx: Vec<usize> = (0..scores.len()).collect();
+        idx.sort_by(|&a, &b| scores[a].total_cmp(&scores[b])); // stable ascending
+        idx.reverse();
+        idx.truncate(k);
+        prop_assert_eq!(top_k_by_score(&scores, k), idx);
+    }
+}

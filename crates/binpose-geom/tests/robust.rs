@@ -1,0 +1,176 @@
+//! The robust solver: properties and the comparison with the paper's procedure.
+
+mod common;
+
+use binpose_geom::robust::{robust_pose_from_segments, robust_pose_with_dimensions};
+use binpose_geom::{pose_from_segments, GeomError, RobustConfig, Segment3};
+use common::*;
+use proptest::prelude::*;
+use rand::SeedableRng;
+
+fn trial_strategy(scenario: Scenario) -> impl Strategy<Value = Trial> {
+    (any::<u64>(), 0.0..2.5f64).prop_map(move |(seed, noise)| {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        make_trial(&mut rng, scenario, noise)
+    })
+}
+
+proptest! {
+    // Fixed seed: the comparison is a measurement, so CI sees the same cases every run.
+    #![proptest_config(ProptestConfig {
+        cases: 64,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(20240607),
+        ..ProptestConfig::default()
+    })]
+
+    /// On clean input the robust solver is close to the paper's procedure on every case (within
+    /// 1 mm and 0.3 deg; on average it is as accurate in translation and better in rotation, see
+    /// `robust_beats_paper_on_corrupted_input`) and returns a proper rotation.
+    #[test]
+    fn clean_input_as_accurate_as_the_paper(t in trial_strategy(Scenario::Clean)) {
+        let cfg = RobustConfig::default();
+        let fit = robust_pose_with_dimensions(&t.segments, &t.scores, &t.dims, &cfg).unwrap();
+        let paper = pose_from_segments(&t.segments, &t.scores, t.dims.height_mm).unwrap();
+        let (rt, rr) = pose_error(&fit.pose, &t.pose);
+        let (pt_, pr) = pose_error(&paper, &t.pose);
+        prop_assert!(rt <= pt_ + 1.0, "robust {rt} mm vs paper {pt_} mm");
+        prop_assert!(rr <= pr + 0.3, "robust {rr} deg vs paper {pr} deg");
+        prop_assert!(orthonormality_defect(&fit.pose) < 1e-12);
+        prop_assert!((fit.pose.rotation.matrix().determinant() - 1.0).abs() < 1e-12);
+        prop_assert_eq!(fit.inliers.len(), 4);
+        prop_assert!(fit.residual_mm < 5.0);
+    }
+
+    /// Distractors, duplicates and a missing side: per case, the robust pose is within 2 cm and
+    /// 3 degrees, or else no worse than the paper's (both failing). How often
+    /// each happens is measured by `robust_beats_paper_on_corrupted_input` and the table in
+    /// docs/robust-solver.md.
+    #[test]
+    fn corrupted_input_robust_accurate_or_no_worse(t in prop_oneof![
+        trial_strategy(Scenario::Distractors),
+        trial_strategy(Scenario::Duplicates),
+        trial_strategy(Scenario::MissingSide)
+    ]) {
+        let fit = robust_pose_with_dimensions(&t.segments, &t.scores, &t.dims, &RobustConfig::default()).unwrap();
+        let (rt, rr) = pose_error(&fit.pose, &t.pose);
+        let paper = pose_from_segments(&t.segments, &t.scores, t.dims.height_mm).ok().map(|p| pose_error(&p, &t.pose));
+        let accurate = rt < 20.0 && rr < 3.0;
+        let no_worse = paper.is_none_or(|(pt_, pr)| rt <= pt_ + 1.0 && rr <= pr + 0.2);
+        prop_assert!(accurate || no_worse, "robust {rt} mm {rr} deg, paper {paper:?}");
+    }
+
+    /// Invariant to the order of the segments and of their endpoints.
+    #[test]
+    fn order_invariant(t in trial_strategy(Scenario::Distractors), flips in prop::collection::vec(any::<bool>(), 16), rot in 0usize..16) {
+        let cfg = RobustConfig::default();
+        let a = robust_pose_with_dimensions(&t.segments, &t.scores, &t.dims, &cfg).unwrap();
+        let n = t.segments.len();
+        let idx: Vec<usize> = (0..n).map(|k| (k + rot) % n).collect();
+        let segs: Vec<Segment3> = idx.iter().zip(&flips).map(|(&i, &f)| if f { t.segments[i].reversed() } else { t.segments[i] }).collect();
+        let scores: Vec<f64> = idx.iter().map(|&i| t.scores[i]).collect();
+        let b = robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg).unwrap();
+        let (dt, dr) = pose_error(&b.pose, &a.pose);
+        prop_assert!(dt < 1e-6 && dr < 1e-6, "{dt} mm {dr} deg");
+    }
+
+    /// Exact recovery from noise-free edges, with or without the size given.
+    #[test]
+    fn exact_recovery(seed in any::<u64>()) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let t = make_trial(&mut rng, Scenario::Clean, 0.0);
+        for top in [Some([t.dims.length_mm, t.dims.width_mm]), None] {
+            let fit = robust_pose_from_segments(&t.segments, &t.scores, t.dims.height_mm, top, &RobustConfig::default()).unwrap();
+            let (te, re) = pose_error(&fit.pose, &t.pose);
+            prop_assert!(te < 1e-6 && re < 1e-6, "{top:?}: {te} mm {re} deg");
+            prop_assert!((fit.top_size_mm[0] - t.dims.length_mm).abs() < 1e-6);
+            prop_assert!(fit.residual_mm < 1e-6);
+        }
+    }
+}
+
+/// The comparison on fixed seeds: the robust solver is clearly better with distractors,
+/// duplicates and a missing side, and no worse on clean input.
+#[test]
+fn robust_beats_paper_on_corrupted_input() {
+    let cfg = RobustConfig::default();
+    for sc in Scenario::ALL {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (mut paper, mut robust) = (Vec::new(), Vec::new());
+        for _ in 0..150 {
+            let t = make_trial(&mut rng, sc, 2.0);
+            paper.push(
+                pose_from_segments(&t.segments, &t.scores, t.dims.height_mm)
+                    .ok()
+                    .map(|p| pose_error(&p, &t.pose)),
+            );
+            robust.push(
+                robust_pose_with_dimensions(&t.segments, &t.scores, &t.dims, &cfg)
+                    .ok()
+                    .map(|f| pose_error(&f.pose, &t.pose)),
+            );
+        }
+        let (p, r) = (tally(&paper), tally(&robust));
+        match sc {
+            Scenario::Clean => {
+                assert!(
+                    r.mean_te_mm <= p.mean_te_mm * 1.02 && r.mean_re_deg <= p.mean_re_deg * 1.02,
+                    "{sc:?}: {r:?} vs {p:?}"
+                );
+                assert_eq!(r.failures, 0);
+            }
+            _ => {
+                assert!(
+                    r.within_1cm_1deg >= 0.95,
+                    "{sc:?}: robust within {}",
+                    r.within_1cm_1deg
+                );
+                assert!(
+                    r.within_1cm_1deg > p.within_1cm_1deg + 0.3,
+                    "{sc:?}: {r:?} vs {p:?}"
+                );
+                assert!(
+                    r.median_te_mm * 3.0 < p.median_te_mm,
+                    "{sc:?}: {r:?} vs {p:?}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn degenerate_input_is_a_typed_error() {
+    let cfg = RobustConfig::default();
+    let s = Segment3::from_array([0.0, 0.0, 1000.0, 100.0, 0.0, 1000.0]);
+    assert!(matches!(
+        robust_pose_from_segments(&[s], &[1.0], 100.0, None, &cfg),
+        Err(GeomError::TooFewSegments { .. })
+    ));
+    assert!(matches!(
+        robust_pose_from_segments(&[s, s], &[1.0], 100.0, None, &cfg),
+        Err(GeomError::ScoreCountMismatch { .. })
+    ));
+    assert!(matches!(
+        robust_pose_from_segments(&[s, s], &[1.0, 1.0], 0.0, None, &cfg),
+        Err(GeomError::NonPositiveBinHeight { .. })
+    ));
+    assert!(matches!(
+        robust_pose_from_segments(&[s, s], &[1.0, 1.0], 100.0, Some([0.0, 10.0]), &cfg),
+        Err(GeomError::NonPositiveBinSize { .. })
+    ));
+    // Two copies of one segment span no plane.
+    assert!(matches!(
+        robust_pose_from_segments(&[s, s], &[1.0, 1.0], 100.0, None, &cfg),
+        Err(GeomError::NoPlane { .. })
+    ));
+}
+
+proptest! {
+    #[test]
+    fn never_panics(lines in prop::collection::vec(prop::array::uniform6(-1e3..1e3f64), 0..10),
+        scores in prop::collection::vec(0.0..1.0f64, 0..10), h in -10.0..300.0f64) {
+        let segs: Vec<Segment3> = lines.iter().map(|l| Segment3::from_array(*l)).collect();
+        if let Ok(f) = robust_pose_from_segments(&segs, &scores, h, None, &RobustConfig::default()) {
+            prop_assert!(orthonormality_defect(&f.pose) < 1e-9);
+        }
+    }
+}
