@@ -218,9 +218,14 @@ impl Moments {
 
 /// Writes every variable of `varmap` to a plain safetensors weights file, atomically.
 pub fn write_weights(path: &Path, varmap: &VarMap) -> Result<()> {
+    write_tensors(path, &varmap_tensors(varmap)?)
+}
+
+/// Writes named tensors (as `f32`) to a plain safetensors file, atomically.
+pub fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
     let mut entries = Vec::new();
-    for (name, tensor) in varmap_tensors(varmap)? {
-        entries.push((name, tensor.dims().to_vec(), f32_bytes(&tensor)?));
+    for (name, tensor) in tensors {
+        entries.push((name.clone(), tensor.dims().to_vec(), f32_bytes(tensor)?));
     }
     let views = entries
         .iter()

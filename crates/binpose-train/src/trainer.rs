@@ -24,8 +24,8 @@ use linedet3d::{param_groups, Detector, DropoutRng};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{
-    read_checkpoint, varmap_tensors, write_atomic, write_checkpoint, write_weights, Checkpoint,
-    CheckpointMeta, RngState, CHECKPOINT_FORMAT,
+    read_checkpoint, varmap_tensors, write_atomic, write_checkpoint, write_tensors, write_weights,
+    Checkpoint, CheckpointMeta, RngState, CHECKPOINT_FORMAT,
 };
 use crate::config::{StageConfig, TrainConfig};
 use crate::data::{
@@ -129,6 +129,10 @@ pub enum Progress<'a> {
         steps: usize,
         /// Weighted total loss of the step.
         loss: f32,
+        /// Learning rate of the non-backbone parameters at this step.
+        lr: f64,
+        /// Global gradient norm before clipping.
+        grad_norm: f64,
     },
     /// An epoch finished and its checkpoint was written.
     EpochEnd(&'a EpochRecord),
@@ -312,6 +316,17 @@ impl Trainer {
             write_weights(&out.join(MODEL_FILE), &varmap)?;
             prev = Some((stage.network_stage(), weights));
         }
+        // Killed after the last checkpoint but before the final weights were written.
+        if let Some((_, weights)) = &prev {
+            if !out.join(MODEL_FILE).exists() {
+                let mut sorted: Vec<(String, Tensor)> = weights
+                    .iter()
+                    .map(|(k, v)| (k.clone(), v.clone()))
+                    .collect();
+                sorted.sort_by(|a, b| a.0.cmp(&b.0));
+                write_tensors(&out.join(MODEL_FILE), &sorted)?;
+            }
+        }
         Ok(TrainSummary {
             model_path: out.join(MODEL_FILE),
             normalization: self.normalization,
@@ -492,6 +507,8 @@ impl Trainer {
                     step,
                     steps: steps_per_epoch,
                     loss: losses.total_value,
+                    lr: stage.lr * last_factor,
+                    grad_norm: stats.grad_norm,
                 });
             }
             if sums.steps != steps_per_epoch {
@@ -913,6 +930,12 @@ mod tests {
         assert_eq!((ck.meta.stage, ck.meta.epochs_done), (1, 2));
         let resumed = trainer(&cfg, &c, true).run(&mut NoHooks).unwrap();
         assert_eq!(numbers(&resumed.epochs), numbers(&summary.epochs));
+        assert_eq!(weights(&a.join(MODEL_FILE)), weights(&c.join(MODEL_FILE)));
+
+        // Resuming a finished run only restores a missing final weights file.
+        std::fs::remove_file(c.join(MODEL_FILE)).unwrap();
+        let finished = trainer(&cfg, &c, true).run(&mut NoHooks).unwrap();
+        assert_eq!(numbers(&finished.epochs), numbers(&summary.epochs));
         assert_eq!(weights(&a.join(MODEL_FILE)), weights(&c.join(MODEL_FILE)));
 
         // A different configuration does not resume silently.
