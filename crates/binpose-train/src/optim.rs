@@ -102,6 +102,9 @@ pub struct StepStats {
     pub clip_scale: f64,
     /// Parameters that had a gradient and were updated.
     pub updated: usize,
+    /// Of those, the ones updated in place without any allocation (contiguous `f32` on the
+    /// CPU); the others took the host round trip.
+    pub in_place: usize,
 }
 
 /// AdamW over parameter groups.
@@ -229,7 +232,7 @@ impl AdamW {
             _ => 1.0,
         };
         let cfg = self.config;
-        let mut updated = 0;
+        let (mut updated, mut in_place) = (0, 0);
         for group in &mut self.groups {
             let lr = group.lr * lr_factor;
             for p in &mut group.params {
@@ -256,7 +259,7 @@ impl AdamW {
                         p.name
                     )));
                 };
-                apply_update(&p.var, grad, m, v, &update)?;
+                in_place += usize::from(apply_update(&p.var, grad, m, v, &update)?);
                 updated += 1;
             }
         }
@@ -264,6 +267,7 @@ impl AdamW {
             grad_norm,
             clip_scale,
             updated,
+            in_place,
         })
     }
 
@@ -417,7 +421,14 @@ impl InplaceOp2 for InPlace<'_> {
     }
 }
 
-fn apply_update(var: &Var, grad: &Tensor, m: &mut [f32], v: &mut [f32], u: &Update) -> Result<()> {
+/// Updates one parameter; true when it was done in place.
+fn apply_update(
+    var: &Var,
+    grad: &Tensor,
+    m: &mut [f32],
+    v: &mut [f32],
+    u: &Update,
+) -> Result<bool> {
     let param = var.as_tensor();
     if grad.dims() != param.dims() {
         return Err(TrainError::OptimizerState(format!(
@@ -438,7 +449,7 @@ fn apply_update(var: &Var, grad: &Tensor, m: &mut [f32], v: &mut [f32], u: &Upda
             moments: RefCell::new((m, v)),
         };
         param.inplace_op2(&grad, &op)?;
-        return Ok(());
+        return Ok(true);
     }
     // Any other device or layout: update on the host and copy back.
     let mut p = param.flatten_all()?.to_vec1::<f32>()?;
@@ -446,7 +457,7 @@ fn apply_update(var: &Var, grad: &Tensor, m: &mut [f32], v: &mut [f32], u: &Upda
     u.apply(&mut p, &g, m, v);
     let new = Tensor::from_vec(p, param.shape(), param.device())?;
     var.set(&new)?;
-    Ok(())
+    Ok(false)
 }
 
 /// Sum of squares of a tensor's elements in f64 (direct read for contiguous CPU f32).
@@ -542,6 +553,7 @@ mod tests {
             grads_seen.push(g);
             let stats = opt.step(&grads, 1.0, None).unwrap();
             assert_eq!(stats.updated, 1);
+            assert_eq!(stats.in_place, 1);
             assert_eq!(stats.clip_scale, 1.0);
         }
         reference_adamw(&mut expected, &grads_seen, 0.1, cfg, &[1.0; 5]);

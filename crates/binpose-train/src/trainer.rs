@@ -948,4 +948,48 @@ mod tests {
         let err = Trainer::with_sources(other, opts, plane_sources(32, 24, Some(3)));
         assert!(matches!(err, Err(TrainError::Checkpoint { .. })));
     }
+
+    #[test]
+    fn every_network_parameter_is_updated_in_place() {
+        let cfg = tiny_config();
+        let net = cfg.network_for(&cfg.stages[0]);
+        let varmap = VarMap::new();
+        let vb = seeded_var_builder(&varmap, 1, DType::F32, &Device::Cpu);
+        let detector = Detector::new(&net, 1, &DropoutRng::new(0), vb).unwrap();
+        let groups = param_groups(&varmap, &net, 1).unwrap();
+        let n_vars = groups.backbone.len() + groups.rest.len();
+        let mut opt = AdamW::new(
+            vec![ParamGroup {
+                name: "all".into(),
+                lr: 1e-3,
+                vars: groups.backbone.into_iter().chain(groups.rest).collect(),
+            }],
+            cfg.optimizer,
+        )
+        .unwrap();
+        let mut sources = plane_sources(32, 24, None);
+        let plan = BatchPlan {
+            samples: epoch_samples(1, 1, 0, 2, true, 0, 0.0),
+            batch_size: 2,
+            cutout: None,
+            normalization: Normalization::new([0.0, 0.0, 1000.0], [200.0, 200.0, 50.0]).unwrap(),
+            width: 32,
+            height: 24,
+        };
+        let batch = crate::data::make_batch(&mut sources, &plan, 0).unwrap();
+        let out = detector
+            .forward(&batch.input_tensor(&Device::Cpu).unwrap(), true)
+            .unwrap();
+        let criterion = SetCriterion::new(cfg.loss_for(&cfg.stages[0])).unwrap();
+        let losses = criterion
+            .compute(&layer_outputs(&out), &batch.targets)
+            .unwrap();
+        let stats = opt
+            .step(&losses.total.backward().unwrap(), 1.0, Some(0.1))
+            .unwrap();
+        assert!(n_vars > 20);
+        assert_eq!(stats.updated, stats.in_place);
+        // Every trainable variable is in the graph and gets a gradient.
+        assert_eq!(stats.updated, n_vars);
+    }
 }
