@@ -19,6 +19,7 @@ mod pose;
 mod segment;
 
 pub mod cases;
+pub mod refine;
 pub mod robust;
 
 pub use error::GeomError;

@@ -1,0 +1,827 @@
+//! Refinement of a bin pose against the scan's own points.
+//!
+//! The network sees a downscaled cloud; the scan has many more points. [`refine_pose`] starts
+//! from a pose (the segments' pose, or any rough guess within a few centimetres and about ten
+//! degrees) and fits the bin's known top rim to the points:
+//!
+//! 1. **Top plane.** Points near the posed top rectangle's outline (inside a ring around it and
+//!    within a height band of the rim) vote for the rim's plane: RANSAC (normals within
+//!    [`RefineConfig::max_tilt_deg`] of the start's z axis; among well-supported planes the
+//!    highest one, so the floor, a pallet or the bin's own floor never wins), then a Tukey IRLS
+//!    refit. This fixes the two tilt angles and the height.
+//! 2. **Rectangle in the plane.** Points on the top face (within the plane band) are assigned to
+//!    the nearest side of the rectangle (corners left out: they may be rounded); along each side,
+//!    in bins of [`RefineConfig::side_bin_mm`], the outermost point marks the rim's outer edge. A
+//!    Tukey IRLS line fit per side gives the side's offset and slope; the slopes give the yaw, the
+//!    offsets of opposite sides give the centre (their midpoint: a flange at rim height or the
+//!    sampling gap moves both edges alike and cancels; with one side missing, the known length or
+//!    width places the centre).
+//! 3. **Coarse to fine.** Steps 1-2 repeat with the in-plane band shrinking
+//!    ([`RefineConfig::bands_mm`]); the coarse steps run on a strided subsample, the last on (up
+//!    to [`RefineConfig::fine_max_points`]) full-resolution points.
+//! 4. **Hypotheses and the fit score.** The start pose, the 90 degree alternative when the top is
+//!    nearly square, and (when the best fit still covers little of the rim) in-plane offsets of
+//!    the start are refined; the result with the best [`FitQuality::score`] wins. The 180 degree
+//!    twin about z is the same rectangle (the fit is symmetric under it), so it needs no run of
+//!    its own. The start pose is scored the same way; when the refined pose does not score
+//!    higher, the start comes back with `improved = false`.
+//!
+//! Points are camera-frame millimetres; `(0, 0, 0)` and non-finite points are missing and skipped.
+//! Clutter inside the bin below the rim and the floor fall outside the bands and are never used;
+//! walls only count in [`FitQuality::wall_inliers`] (a diagnostic).
+
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::{BinDimensions, GeomError, Pose};
+
+/// The bin's outer box for refinement: length x width of the top, full height (mm).
+pub type BinBox = BinDimensions;
+
+/// Tuning of [`refine_pose`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RefineConfig {
+    /// The coarse steps use at most this many points (a stride over the valid points).
+    pub max_points: usize,
+    /// The final step uses at most this many points (a stride over the valid points).
+    pub fine_max_points: usize,
+    /// In-plane half-widths of the band around the outline, coarse to fine (mm): a point is
+    /// used when it lies at most this far outside the outline or this plus
+    /// [`Self::ring_inner_mm`] inside it.
+    pub bands_mm: Vec<f64>,
+    /// Height band of the first plane search around the posed rim (mm): up this far above the
+    /// rim, down the same or `0.6 x height`, whichever is less.
+    pub height_band_mm: f64,
+    /// Half-width of the plane band once the plane is found: top-face points (mm).
+    pub plane_tolerance_mm: f64,
+    /// How far inside the outer outline the rim's top face may extend (wall thickness plus
+    /// margin, mm).
+    pub ring_inner_mm: f64,
+    /// Length left out at each end of a side (rounded corners, mm).
+    pub corner_margin_mm: f64,
+    /// Along-side bin length for the outer-edge samples (mm).
+    pub side_bin_mm: f64,
+    /// RANSAC iterations of the first plane search.
+    pub ransac_iterations: usize,
+    /// Largest angle between the start's z axis and a candidate plane normal (degrees).
+    pub max_tilt_deg: f64,
+    /// Refine the 90 degree alternative too when `(length - width) / length` is below this.
+    pub square_ratio: f64,
+    /// Try in-plane offsets of the start when the best fit's coverage is below this.
+    pub min_coverage: f64,
+    /// Offsets tried then: this shift (mm) along each bin axis and this yaw (degrees) each way.
+    pub offset_mm: f64,
+    /// Yaw of the offset hypotheses (degrees).
+    pub offset_yaw_deg: f64,
+    /// Fewest band points the first step needs.
+    pub min_points: usize,
+    /// Scale of the score's residual penalty (mm).
+    pub score_sigma_mm: f64,
+    /// Seed of the RANSAC sampler (the result is deterministic).
+    pub seed: u64,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self {
+            max_points: 40_000,
+            fine_max_points: 250_000,
+            bands_mm: vec![100.0, 60.0, 35.0, 20.0, 12.0],
+            height_band_mm: 120.0,
+            plane_tolerance_mm: 5.0,
+            ring_inner_mm: 15.0,
+            corner_margin_mm: 25.0,
+            side_bin_mm: 8.0,
+            ransac_iterations: 300,
+            max_tilt_deg: 25.0,
+            square_ratio: 0.15,
+            min_coverage: 0.6,
+            offset_mm: 40.0,
+            offset_yaw_deg: 12.0,
+            min_points: 40,
+            score_sigma_mm: 3.0,
+            seed: 0x5eed,
+        }
+    }
+}
+
+/// How well a pose fits the points (see [`score_pose`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FitQuality {
+    /// RMS distance of the rim's top-face points to the top plane (mm).
+    pub inlier_rms_mm: f64,
+    /// RMS of the outer-edge samples' distance to the outline (mm; 0 when none).
+    pub boundary_rms_mm: f64,
+    /// Points on the rim's top face (within the plane band and the ring).
+    pub rim_inliers: usize,
+    /// Points on an outer wall plane just below the rim (diagnostic only).
+    pub wall_inliers: usize,
+    /// Fraction `[0, 1]` of the outline's along-side bins that hold a rim point.
+    pub coverage: f64,
+    /// `coverage * clear * exp(-(inlier_rms^2 + boundary_rms^2) / (2 sigma^2))`, in `[0, 1]`,
+    /// where `clear` is the fraction of ring points not above the rim (up to 60 mm);
+    /// higher is better. A correct pose scores about 0.6-0.95 on a fully visible rim.
+    pub score: f64,
+}
+
+/// The result of [`refine_pose`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Refinement {
+    /// The refined pose (or the start when `improved` is false).
+    pub pose: Pose,
+    /// The pose refinement started from.
+    pub start_pose: Pose,
+    /// Fit quality of `pose`.
+    pub fit: FitQuality,
+    /// Fit quality of `start_pose`.
+    pub start_fit: FitQuality,
+    /// Whether `pose` scores higher than `start_pose` (if not, `pose == start_pose`).
+    pub improved: bool,
+    /// Which hypothesis won: 0 the start, 1 the 90 degree alternative, 2.. the offsets.
+    pub hypothesis: usize,
+}
+
+/// Validated bin and the precomputed outline quantities.
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    half_l: f64,
+    half_w: f64,
+    top_z: f64,
+    height: f64,
+}
+
+impl Geometry {
+    fn new(bin: &BinBox) -> Result<Self, GeomError> {
+        // Re-validate: the fields are public.
+        let b = BinDimensions::new(bin.length_mm, bin.width_mm, bin.height_mm)?;
+        Ok(Self {
+            half_l: b.length_mm / 2.0,
+            half_w: b.width_mm / 2.0,
+            top_z: b.height_mm / 2.0,
+            height: b.height_mm,
+        })
+    }
+
+    /// The sides: (normal axis 0 = x / 1 = y, sign, half size along the normal, half length).
+    fn sides(&self) -> [(usize, f64, f64, f64); 4] {
+        [
+            (0, 1.0, self.half_l, self.half_w),
+            (0, -1.0, self.half_l, self.half_w),
+            (1, 1.0, self.half_w, self.half_l),
+            (1, -1.0, self.half_w, self.half_l),
+        ]
+    }
+
+    /// Signed distance outside the outer rectangle (negative inside), in-plane (mm).
+    fn outside(&self, p: &Vector3<f64>) -> f64 {
+        (p.x.abs() - self.half_l).max(p.y.abs() - self.half_w)
+    }
+}
+
+/// Camera -> bin transform of a pose, precomputed.
+struct ToBin {
+    rt: Matrix3<f64>,
+    t: Vector3<f64>,
+}
+
+impl ToBin {
+    fn new(pose: &Pose) -> Self {
+        Self {
+            rt: pose.rotation.matrix().transpose(),
+            t: pose.translation_mm,
+        }
+    }
+
+    fn apply(&self, p: &[f32; 3]) -> Vector3<f64> {
+        self.rt * (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - self.t)
+    }
+}
+
+fn is_valid(p: &[f32; 3]) -> bool {
+    p.iter().all(|v| v.is_finite()) && !(p[0] == 0.0 && p[1] == 0.0 && p[2] == 0.0)
+}
+
+/// Every `stride`-th valid point, at most `max` (a stride chosen from the valid count).
+fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
+    let valid = points.iter().filter(|p| is_valid(p)).count();
+    let stride = valid.div_ceil(max.max(1)).max(1);
+    points
+        .iter()
+        .filter(|p| is_valid(p))
+        .step_by(stride)
+        .copied()
+        .collect()
+}
+
+/// Small deterministic generator for RANSAC (splitmix64).
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+}
+
+fn tukey(r: f64, c: f64) -> f64 {
+    let u = r / c;
+    if u.abs() >= 1.0 {
+        0.0
+    } else {
+        let s = 1.0 - u * u;
+        s * s
+    }
+}
+
+/// Plane `z = a x + b y + c` in the bin frame.
+#[derive(Debug, Clone, Copy)]
+struct PlaneZ {
+    a: f64,
+    b: f64,
+    c: f64,
+}
+
+impl PlaneZ {
+    fn residual(&self, p: &Vector3<f64>) -> f64 {
+        p.z - (self.a * p.x + self.b * p.y + self.c)
+    }
+}
+
+/// Weighted least squares of `z = a x + b y + c`; `None` when singular.
+fn fit_plane_weighted(points: &[Vector3<f64>], weights: &[f64]) -> Option<PlaneZ> {
+    let mut m = Matrix3::<f64>::zeros();
+    let mut v = Vector3::<f64>::zeros();
+    for (p, &w) in points.iter().zip(weights) {
+        if w <= 0.0 {
+            continue;
+        }
+        let row = Vector3::new(p.x, p.y, 1.0);
+        m += w * row * row.transpose();
+        v += w * p.z * row;
+    }
+    let s = m.try_inverse()? * v;
+    s.iter().all(|x| x.is_finite()).then_some(PlaneZ {
+        a: s.x,
+        b: s.y,
+        c: s.z,
+    })
+}
+
+fn irls_plane(points: &[Vector3<f64>], start: PlaneZ, c: f64, iterations: usize) -> PlaneZ {
+    let mut plane = start;
+    let mut w = vec![0.0; points.len()];
+    for _ in 0..iterations {
+        for (wi, p) in w.iter_mut().zip(points) {
+            *wi = tukey(plane.residual(p), c);
+        }
+        match fit_plane_weighted(points, &w) {
+            Some(p) => plane = p,
+            None => break,
+        }
+    }
+    plane
+}
+
+/// RANSAC over the band points: the highest plane among those with at least 30% of the best
+/// support, normals within `max_tilt` of the bin's z axis.
+fn ransac_top_plane(
+    points: &[Vector3<f64>],
+    tol: f64,
+    iterations: usize,
+    max_tilt_deg: f64,
+    rng: &mut SplitMix,
+) -> Option<PlaneZ> {
+    if points.len() < 3 {
+        return None;
+    }
+    let eval_stride = points.len().div_ceil(1500).max(1);
+    // Samples come from the upper half (by bin z) of the band: the rim is the bin's top, walls
+    // and floors lie below it.
+    let mut by_z: Vec<Vector3<f64>> = points.to_vec();
+    by_z.sort_unstable_by(|a, b| b.z.total_cmp(&a.z));
+    by_z.truncate((by_z.len() / 2).max(3));
+    let pool = &by_z;
+    let cos_max = max_tilt_deg.to_radians().cos();
+    let mut found: Vec<(usize, PlaneZ)> = Vec::with_capacity(iterations);
+    for _ in 0..iterations {
+        let (p0, p1, p2) = (
+            pool[rng.below(pool.len())],
+            pool[rng.below(pool.len())],
+            pool[rng.below(pool.len())],
+        );
+        let n = (p1 - p0).cross(&(p2 - p0));
+        let norm = n.norm();
+        if norm < 1e-6 {
+            continue;
+        }
+        let n = if n.z < 0.0 { -n / norm } else { n / norm };
+        if n.z < cos_max {
+            continue;
+        }
+        let plane = PlaneZ {
+            a: -n.x / n.z,
+            b: -n.y / n.z,
+            c: n.dot(&p0) / n.z,
+        };
+        // Vertical distance threshold scaled to a perpendicular one.
+        let vtol = tol / n.z;
+        // Support minus twice the points above the plane: the rim is the top of the bin, so a
+        // plane cutting through the walls (points above it) is penalised.
+        let (mut inl, mut above) = (0usize, 0usize);
+        for p in points.iter().step_by(eval_stride) {
+            let r = plane.residual(p);
+            if r.abs() <= vtol {
+                inl += 1;
+            } else if r > vtol && r < 80.0 {
+                above += 1;
+            }
+        }
+        found.push((inl.saturating_sub(2 * above), plane));
+    }
+    let best = found.iter().map(|f| f.0).max()?;
+    if best < 3 {
+        return None;
+    }
+    let threshold = (best as f64 * 0.3).ceil() as usize;
+    let winner = found.iter().find(|f| f.0 == best).map(|f| f.1)?;
+    let normal = |p: &PlaneZ| Vector3::new(-p.a, -p.b, 1.0).normalize();
+    let nw = normal(&winner);
+    // A well-supported plane parallel to the winner and above it is the rim (the winner was then
+    // the bin's floor, a pallet or the floor around).
+    let cos_par = 5.0f64.to_radians().cos();
+    found
+        .into_iter()
+        .filter(|f| f.0 >= threshold && normal(&f.1).dot(&nw) >= cos_par)
+        .map(|f| f.1)
+        .chain(std::iter::once(winner))
+        .max_by(|a, b| a.c.total_cmp(&b.c))
+}
+
+/// Move `pose` so that its top face lies on `plane` (given in the pose's bin frame), keeping the
+/// in-plane position of the top centre.
+fn apply_plane(pose: &Pose, plane: &PlaneZ, geo: &Geometry) -> Pose {
+    let n = Vector3::new(-plane.a, -plane.b, 1.0).normalize();
+    // -a x - b y + z = c, so n . p = c * n.z on the plane.
+    let d = n.z * plane.c;
+    let top = Vector3::new(0.0, 0.0, geo.top_z);
+    let q = top - (n.dot(&top) - d) * n;
+    let origin = q - geo.top_z * n;
+    let align = Rotation3::rotation_between(&Vector3::z(), &n).unwrap_or_else(Rotation3::identity);
+    Pose::new(
+        pose.rotation * align,
+        pose.translation_mm + pose.rotation * origin,
+    )
+}
+
+/// Outer-edge samples of one side: (along coordinate, outward distance) per along-side bin.
+fn side_samples(
+    points: &[Vector3<f64>],
+    geo: &Geometry,
+    side: usize,
+    band_out: f64,
+    band_in: f64,
+    cfg: &RefineConfig,
+) -> Vec<(f64, f64)> {
+    let (axis, sign, half_n, half_a) = geo.sides()[side];
+    let usable = half_a - cfg.corner_margin_mm;
+    if usable <= cfg.side_bin_mm {
+        return Vec::new();
+    }
+    let nbins = ((2.0 * usable) / cfg.side_bin_mm).ceil() as usize;
+    let mut best = vec![f64::NEG_INFINITY; nbins];
+    for p in points {
+        let (normal, along) = if axis == 0 { (p.x, p.y) } else { (p.y, p.x) };
+        let e = sign * normal - half_n;
+        if e > band_out || e < -band_in || along.abs() > usable {
+            continue;
+        }
+        // Nearest side only: the point must be farther from every other side's line.
+        let ex = p.x.abs() - geo.half_l;
+        let ey = p.y.abs() - geo.half_w;
+        let other = if axis == 0 { ey } else { ex };
+        if e.abs() > other.abs() && other > -band_in {
+            continue;
+        }
+        let k = (((along + usable) / cfg.side_bin_mm) as usize).min(nbins - 1);
+        if e > best[k] {
+            best[k] = e;
+        }
+    }
+    best.iter()
+        .enumerate()
+        .filter(|(_, e)| e.is_finite())
+        .map(|(k, &e)| (-usable + (k as f64 + 0.5) * cfg.side_bin_mm, e))
+        .collect()
+}
+
+/// Robust line `e = alpha + beta * along` through the samples; `None` with too few of them.
+fn fit_side_line(samples: &[(f64, f64)], c: f64) -> Option<(f64, f64, f64)> {
+    if samples.len() < 4 {
+        return None;
+    }
+    let lo = samples.iter().map(|s| s.0).fold(f64::INFINITY, f64::min);
+    let hi = samples
+        .iter()
+        .map(|s| s.0)
+        .fold(f64::NEG_INFINITY, f64::max);
+    if hi - lo < 40.0 {
+        return None;
+    }
+    let mut w = vec![1.0; samples.len()];
+    let (mut alpha, mut beta) = (0.0, 0.0);
+    for it in 0..8 {
+        let (mut sw, mut sa, mut se, mut saa, mut sae) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for (s, &wi) in samples.iter().zip(&w) {
+            sw += wi;
+            sa += wi * s.0;
+            se += wi * s.1;
+            saa += wi * s.0 * s.0;
+            sae += wi * s.0 * s.1;
+        }
+        if sw < 3.0 {
+            return None;
+        }
+        let det = sw * saa - sa * sa;
+        if det.abs() < 1e-9 {
+            return None;
+        }
+        beta = (sw * sae - sa * se) / det;
+        alpha = (se - beta * sa) / sw;
+        let scale = if it == 0 { c * 2.0 } else { c };
+        for (s, wi) in samples.iter().zip(w.iter_mut()) {
+            *wi = tukey(s.1 - alpha - beta * s.0, scale);
+        }
+    }
+    let support: f64 = w.iter().sum();
+    (alpha.is_finite() && beta.is_finite()).then_some((alpha, beta, support))
+}
+
+/// One in-plane update: yaw and centre from the four sides' outer edges. `None` when no side
+/// pair gives an orientation.
+fn inplane_update(
+    pose: &Pose,
+    points: &[Vector3<f64>],
+    geo: &Geometry,
+    band: f64,
+    cfg: &RefineConfig,
+) -> Option<Pose> {
+    let band_in = band + cfg.ring_inner_mm;
+    let c = (band * 0.5).max(cfg.plane_tolerance_mm);
+    let mut lines: [Option<(f64, f64, f64)>; 4] = [None; 4];
+    for (side, line) in lines.iter_mut().enumerate() {
+        *line = fit_side_line(&side_samples(points, geo, side, band, band_in, cfg), c);
+    }
+    // Yaw estimates per side (see the sign conventions in the module docs of the sides).
+    let yaw_sign = [-1.0, 1.0, 1.0, -1.0];
+    let (mut num, mut den) = (0.0, 0.0);
+    for (side, line) in lines.iter().enumerate() {
+        if let Some((_, beta, support)) = line {
+            let half_a = geo.sides()[side].3;
+            let w = support * half_a * half_a;
+            num += w * yaw_sign[side] * beta.atan();
+            den += w;
+        }
+    }
+    if den <= 0.0 {
+        return None;
+    }
+    let yaw = num / den;
+    let centre = |plus: Option<(f64, f64, f64)>, minus: Option<(f64, f64, f64)>| match (plus, minus)
+    {
+        (Some(p), Some(m)) => (p.0 - m.0) / 2.0,
+        (Some(p), None) => p.0,
+        (None, Some(m)) => -m.0,
+        (None, None) => 0.0,
+    };
+    let dx = centre(lines[0], lines[1]);
+    let dy = centre(lines[2], lines[3]);
+    if !(yaw.is_finite() && dx.is_finite() && dy.is_finite()) {
+        return None;
+    }
+    let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw);
+    Some(Pose::new(
+        pose.rotation * rz,
+        pose.translation_mm + pose.rotation * Vector3::new(dx, dy, 0.0),
+    ))
+}
+
+/// Band points of a pose in its bin frame: near the outline in-plane, within `[z_lo, z_hi]`
+/// of the rim height.
+fn band_points(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    geo: &Geometry,
+    band: f64,
+    below: f64,
+    above: f64,
+    ring_inner: f64,
+) -> Vec<Vector3<f64>> {
+    let to_bin = ToBin::new(pose);
+    points
+        .iter()
+        .filter_map(|p| {
+            let b = to_bin.apply(p);
+            let dz = b.z - geo.top_z;
+            if dz < -below || dz > above {
+                return None;
+            }
+            let out = geo.outside(&b);
+            (out <= band && out >= -(band + ring_inner)).then_some(b)
+        })
+        .collect()
+}
+
+/// One plane step (RANSAC when `search`, else IRLS from the current plane) and one in-plane
+/// step at `band`.
+fn step(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    geo: &Geometry,
+    band: f64,
+    search: bool,
+    cfg: &RefineConfig,
+    rng: &mut SplitMix,
+) -> Result<Pose, GeomError> {
+    let tol = cfg.plane_tolerance_mm;
+    let (below, above) = if search {
+        (cfg.height_band_mm.min(0.6 * geo.height), cfg.height_band_mm)
+    } else {
+        let b = (band * 0.5).max(2.0 * tol);
+        (b, b)
+    };
+    let near = band_points(points, pose, geo, band, below, above, cfg.ring_inner_mm);
+    if near.len() < cfg.min_points {
+        return Err(GeomError::NoPlane {
+            reason: format!(
+                "{} point(s) near the posed rim (band {band} mm), at least {} needed",
+                near.len(),
+                cfg.min_points
+            ),
+        });
+    }
+    let start = if search {
+        ransac_top_plane(&near, tol, cfg.ransac_iterations, cfg.max_tilt_deg, rng).ok_or_else(
+            || GeomError::NoPlane {
+                reason: format!(
+                    "no plane within {} deg of the start's z axis among {} rim-band point(s)",
+                    cfg.max_tilt_deg,
+                    near.len()
+                ),
+            },
+        )?
+    } else {
+        PlaneZ {
+            a: 0.0,
+            b: 0.0,
+            c: geo.top_z,
+        }
+    };
+    let c = if search {
+        2.0 * tol
+    } else {
+        below.min(3.0 * tol)
+    };
+    let plane = irls_plane(&near, start, c, 4);
+    let plane = irls_plane(&near, plane, tol, 3);
+    // Last refits with a data-driven scale (MAD of the inliers): walls meeting the rim add
+    // residuals spread over the band, the top face a narrow peak.
+    let mut plane = plane;
+    for _ in 0..if search { 0 } else { 2 } {
+        let mut r: Vec<f64> = near
+            .iter()
+            .map(|p| plane.residual(p).abs())
+            .filter(|r| *r <= tol)
+            .collect();
+        if r.len() < cfg.min_points {
+            break;
+        }
+        let mid = r.len() / 2;
+        let mad = *r.select_nth_unstable_by(mid, f64::total_cmp).1;
+        let c = (4.685 * 1.4826 * mad).clamp(2.0, tol);
+        plane = irls_plane(&near, plane, c, 3);
+    }
+    let pose = apply_plane(pose, &plane, geo);
+    // Top-face points in the updated frame.
+    let top = band_points(points, &pose, geo, band, tol, tol, cfg.ring_inner_mm);
+    Ok(inplane_update(&pose, &top, geo, band, cfg).unwrap_or(pose))
+}
+
+/// Score a pose against the points: rim coverage and residuals (see [`FitQuality`]).
+///
+/// `points`: camera-frame mm, zeros missing. Errors only on an invalid bin.
+pub fn score_pose(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    bin: &BinBox,
+    cfg: &RefineConfig,
+) -> Result<FitQuality, GeomError> {
+    let geo = Geometry::new(bin)?;
+    let pts = subsample(points, cfg.fine_max_points);
+    Ok(score_geo(&pts, pose, &geo, cfg))
+}
+
+fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfig) -> FitQuality {
+    let tol = cfg.plane_tolerance_mm;
+    let to_bin = ToBin::new(pose);
+    let (mut rim, mut walls, mut above, mut sum_z2) = (0usize, 0usize, 0usize, 0.0);
+    let mut top = Vec::new();
+    for p in points {
+        let b = to_bin.apply(p);
+        let dz = b.z - geo.top_z;
+        let out = geo.outside(&b);
+        if dz.abs() <= tol {
+            if out <= 3.0 && out >= -cfg.ring_inner_mm {
+                rim += 1;
+                sum_z2 += dz * dz;
+                top.push(b);
+            }
+        } else if dz < -tol && dz > -40.0 && out.abs() <= 3.0 {
+            walls += 1;
+        } else if dz > tol && dz < 60.0 && out <= 3.0 && out >= -cfg.ring_inner_mm {
+            above += 1;
+        }
+    }
+    let (mut covered, mut total, mut sum_e2) = (0usize, 0usize, 0.0);
+    for side in 0..4 {
+        let half_a = geo.sides()[side].3;
+        let usable = half_a - cfg.corner_margin_mm;
+        if usable > cfg.side_bin_mm {
+            total += ((2.0 * usable) / cfg.side_bin_mm).ceil() as usize;
+        }
+        let samples = side_samples(&top, geo, side, 3.0, cfg.ring_inner_mm, cfg);
+        covered += samples.len();
+        sum_e2 += samples.iter().map(|s| s.1 * s.1).sum::<f64>();
+    }
+    let inlier_rms_mm = if rim > 0 {
+        (sum_z2 / rim as f64).sqrt()
+    } else {
+        0.0
+    };
+    let boundary_rms_mm = if covered > 0 {
+        (sum_e2 / covered as f64).sqrt()
+    } else {
+        0.0
+    };
+    let coverage = if total > 0 {
+        covered as f64 / total as f64
+    } else {
+        0.0
+    };
+    let s2 = 2.0 * cfg.score_sigma_mm * cfg.score_sigma_mm;
+    // Points above the rim within the ring contradict the pose (the rim is the bin's top).
+    let clear = if rim + above > 0 {
+        rim as f64 / (rim + above) as f64
+    } else {
+        0.0
+    };
+    let score = coverage * clear * (-(inlier_rms_mm.powi(2) + boundary_rms_mm.powi(2)) / s2).exp();
+    FitQuality {
+        inlier_rms_mm,
+        boundary_rms_mm,
+        rim_inliers: rim,
+        wall_inliers: walls,
+        coverage,
+        score,
+    }
+}
+
+fn check_pose(pose: &Pose) -> Result<(), GeomError> {
+    let finite = pose.rotation.matrix().iter().all(|v| v.is_finite())
+        && pose.translation_mm.iter().all(|v| v.is_finite());
+    if finite {
+        Ok(())
+    } else {
+        Err(GeomError::NonFinite {
+            what: "initial pose".to_string(),
+        })
+    }
+}
+
+/// Refine one hypothesis coarse to fine.
+fn run_hypothesis(
+    coarse: &[[f32; 3]],
+    fine: &[[f32; 3]],
+    start: &Pose,
+    geo: &Geometry,
+    cfg: &RefineConfig,
+) -> Result<Pose, GeomError> {
+    let mut rng = SplitMix(cfg.seed);
+    let mut pose = *start;
+    let fallback = [60.0, 35.0, 20.0, 12.0];
+    let bands: &[f64] = if cfg.bands_mm.is_empty() {
+        &fallback
+    } else {
+        &cfg.bands_mm
+    };
+    for (i, &band) in bands.iter().enumerate() {
+        pose = step(coarse, &pose, geo, band, i == 0, cfg, &mut rng)?;
+    }
+    let last = bands.last().copied().unwrap_or(12.0);
+    for _ in 0..2 {
+        pose = step(fine, &pose, geo, last, false, cfg, &mut rng)?;
+    }
+    Ok(pose)
+}
+
+/// Refine a bin pose against a scan's points (see the module docs for the method).
+///
+/// * `points`: camera-frame points (mm), any order (a structured cloud's row-major points work
+///   as they are); `(0, 0, 0)` and non-finite points are missing.
+/// * `initial`: the starting bin -> camera pose (mm).
+/// * `bin`: the bin's outer length, width (top) and height (mm).
+///
+/// Errors: an invalid bin ([`GeomError::NonPositiveBinSize`] / [`GeomError::NonPositiveBinHeight`]),
+/// a non-finite start ([`GeomError::NonFinite`]), or no rim found near the start for any
+/// hypothesis ([`GeomError::NoPlane`], e.g. too few points near the posed rim).
+pub fn refine_pose(
+    points: &[[f32; 3]],
+    initial: &Pose,
+    bin: &BinBox,
+    cfg: &RefineConfig,
+) -> Result<Refinement, GeomError> {
+    let geo = Geometry::new(bin)?;
+    check_pose(initial)?;
+    let coarse = subsample(points, cfg.max_points);
+    let fine = subsample(points, cfg.fine_max_points);
+    if coarse.len() < cfg.min_points {
+        return Err(GeomError::NoPlane {
+            reason: format!(
+                "{} valid point(s) in the scan, at least {} needed",
+                coarse.len(),
+                cfg.min_points
+            ),
+        });
+    }
+    let start_fit = score_geo(&fine, initial, &geo, cfg);
+
+    let mut hypotheses = vec![*initial];
+    if (geo.half_l - geo.half_w) / geo.half_l < cfg.square_ratio {
+        let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+        hypotheses.push(Pose::new(initial.rotation * rz, initial.translation_mm));
+    }
+    let mut best: Option<(usize, Pose, FitQuality)> = None;
+    let mut last_err = None;
+    let mut try_one =
+        |k: usize, h: &Pose, best: &mut Option<(usize, Pose, FitQuality)>| match run_hypothesis(
+            &coarse, &fine, h, &geo, cfg,
+        ) {
+            Ok(pose) => {
+                let fit = score_geo(&fine, &pose, &geo, cfg);
+                if best.as_ref().is_none_or(|b| fit.score > b.2.score) {
+                    *best = Some((k, pose, fit));
+                }
+            }
+            Err(e) => last_err = Some(e),
+        };
+    for (k, h) in hypotheses.iter().enumerate() {
+        try_one(k, h, &mut best);
+    }
+    let weak = best
+        .as_ref()
+        .is_none_or(|b| b.2.coverage < cfg.min_coverage);
+    if weak {
+        let (x, y, _) = initial.axes();
+        let d = cfg.offset_mm;
+        let yaw = cfg.offset_yaw_deg.to_radians();
+        let mut offsets = Vec::new();
+        for shift in [x * d, -x * d, y * d, -y * d] {
+            offsets.push(Pose::new(initial.rotation, initial.translation_mm + shift));
+        }
+        for a in [yaw, -yaw] {
+            let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), a);
+            offsets.push(Pose::new(initial.rotation * rz, initial.translation_mm));
+        }
+        let base = hypotheses.len();
+        for (k, h) in offsets.iter().enumerate() {
+            try_one(base + k, h, &mut best);
+        }
+    }
+    match best {
+        Some((k, pose, fit)) if fit.score > start_fit.score => Ok(Refinement {
+            pose,
+            start_pose: *initial,
+            fit,
+            start_fit,
+            improved: true,
+            hypothesis: k,
+        }),
+        Some(_) => Ok(Refinement {
+            pose: *initial,
+            start_pose: *initial,
+            fit: start_fit,
+            start_fit,
+            improved: false,
+            hypothesis: 0,
+        }),
+        None => Err(last_err.unwrap_or_else(|| GeomError::NoPlane {
+            reason: "no hypothesis could be refined".to_string(),
+        })),
+    }
+}

@@ -1,0 +1,233 @@
+//! Refinement against synthetic point sets: a bin's rim, walls, floor and clutter sampled
+//! analytically, seen by a camera looking down.
+
+use binpose_geom::refine::{refine_pose, score_pose, BinBox, RefineConfig};
+use binpose_geom::{BinDimensions, GeomError, Pose};
+use nalgebra::{Point3, Rotation3, Vector3};
+use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Points (camera mm) of a bin of `bin` size at `pose`: rim top face (wall 6 mm), the walls'
+/// upper parts inside and out, the bin floor, a clutter box, and the floor around.
+fn scene(bin: &BinBox, pose: &Pose, spacing: f64, clutter: bool, seed: u64) -> Vec<[f32; 3]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (l, w, h) = (bin.length_mm / 2.0, bin.width_mm / 2.0, bin.height_mm / 2.0);
+    let t = 6.0;
+    let mut local: Vec<Point3<f64>> = Vec::new();
+    let grid = |a0: f64, a1: f64| {
+        let n = ((a1 - a0) / spacing).ceil() as usize;
+        (0..=n).map(move |i| a0 + (a1 - a0) * i as f64 / n.max(1) as f64)
+    };
+    // Rim top face.
+    for x in grid(-l, l) {
+        for y in grid(-w, w) {
+            if x.abs() > l - t || y.abs() > w - t {
+                local.push(Point3::new(x, y, h));
+            }
+        }
+    }
+    // Outer walls of the +x and +y sides, inner walls of the -x and -y sides (upper half).
+    for z in grid(0.0, h - spacing) {
+        for y in grid(-w, w) {
+            local.push(Point3::new(l, y, z));
+            local.push(Point3::new(-l + t, y.clamp(-w + t, w - t), z));
+        }
+        for x in grid(-l, l) {
+            local.push(Point3::new(x, w, z));
+            local.push(Point3::new(x.clamp(-l + t, l - t), -w + t, z));
+        }
+    }
+    // Bin floor and scene floor.
+    for x in grid(-l + t, l - t) {
+        for y in grid(-w + t, w - t) {
+            local.push(Point3::new(x, y, -h + 8.0));
+        }
+    }
+    for x in grid(-l - 200.0, l + 200.0) {
+        for y in grid(-w - 200.0, w + 200.0) {
+            if x.abs() > l || y.abs() > w {
+                local.push(Point3::new(x, y, -h));
+            }
+        }
+    }
+    if clutter {
+        // A box close to the +x wall, its top 30 mm below the rim; and one reaching above it.
+        for x in grid(l - 80.0, l - 12.0) {
+            for y in grid(-60.0, 60.0) {
+                local.push(Point3::new(x, y, h - 30.0));
+            }
+        }
+        for x in grid(-60.0, 0.0) {
+            for y in grid(-40.0, 40.0) {
+                local.push(Point3::new(x, y, h + 40.0));
+            }
+        }
+    }
+    local
+        .iter()
+        .map(|p| {
+            let c = pose.transform_bin_to_camera(p);
+            let n = 0.4 * (rng.random::<f64>() - 0.5) * 2.0;
+            [c.x as f32, c.y as f32, (c.z + n) as f32]
+        })
+        .collect()
+}
+
+fn truth() -> Pose {
+    // Camera looking down at the bin, slightly tilted.
+    let r = Rotation3::from_euler_angles(std::f64::consts::PI - 0.15, 0.1, 0.6);
+    Pose::new(r, Vector3::new(40.0, -25.0, 1250.0))
+}
+
+fn perturb(p: &Pose, t_mm: f64, r_deg: f64, rng: &mut ChaCha8Rng) -> Pose {
+    let mut unit = || {
+        let v = Vector3::new(
+            rng.random::<f64>() - 0.5,
+            rng.random::<f64>() - 0.5,
+            rng.random::<f64>() - 0.5,
+        );
+        v.normalize()
+    };
+    let axis = unit();
+    let dir = unit();
+    let rot = Rotation3::new(axis * r_deg.to_radians());
+    Pose::new(p.rotation * rot, p.translation_mm + dir * t_mm)
+}
+
+/// (e_TE mm, e_RE deg) with the bin's 180 degree symmetry.
+fn errors(gt: &Pose, p: &Pose) -> (f64, f64) {
+    let angle = |a: &Pose| (a.rotation.inverse() * p.rotation).angle().to_degrees();
+    (
+        (gt.translation_mm - p.translation_mm).norm(),
+        angle(gt).min(angle(&gt.symmetric_twin())),
+    )
+}
+
+fn bin() -> BinBox {
+    BinDimensions::new(600.0, 400.0, 250.0).unwrap()
+}
+
+#[test]
+fn converges_from_network_sized_errors() {
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 3.0, true, 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let cfg = RefineConfig::default();
+    for trial in 0..6 {
+        let (t, r) = if trial % 2 == 0 {
+            (50.0, 12.0)
+        } else {
+            (20.0, 5.0)
+        };
+        let start = perturb(&gt, t, r, &mut rng);
+        let out = refine_pose(&pts, &start, &bin(), &cfg).unwrap();
+        let (et, er) = errors(&gt, &out.pose);
+        assert!(out.improved, "trial {trial}: not improved");
+        assert!(et < 3.0 && er < 0.5, "trial {trial}: {et} mm, {er} deg");
+        assert!(out.fit.score > out.start_fit.score);
+        assert!(out.fit.coverage > 0.9, "coverage {}", out.fit.coverage);
+    }
+}
+
+#[test]
+fn clutter_and_floor_do_not_pull_the_fit() {
+    // Starting at the truth, refinement stays there despite the clutter and floor points.
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 3.0, true, 2);
+    let out = refine_pose(&pts, &gt, &bin(), &RefineConfig::default()).unwrap();
+    let (et, er) = errors(&gt, &out.pose);
+    assert!(et < 1.5 && er < 0.2, "{et} mm {er} deg");
+}
+
+#[test]
+fn near_square_bin_recovers_from_a_quarter_turn() {
+    let sq = BinDimensions::new(420.0, 380.0, 200.0).unwrap();
+    let gt = truth();
+    let pts = scene(&sq, &gt, 3.0, false, 3);
+    let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+    let start = Pose::new(
+        gt.rotation * rz,
+        gt.translation_mm + Vector3::new(10.0, 5.0, 0.0),
+    );
+    let out = refine_pose(&pts, &start, &sq, &RefineConfig::default()).unwrap();
+    let (et, er) = errors(&gt, &out.pose);
+    assert_eq!(out.hypothesis, 1);
+    assert!(et < 3.0 && er < 0.5, "{et} mm {er} deg");
+}
+
+#[test]
+fn degenerate_inputs_give_typed_errors() {
+    let cfg = RefineConfig::default();
+    let gt = truth();
+    // No points at all.
+    assert!(matches!(
+        refine_pose(&[], &gt, &bin(), &cfg),
+        Err(GeomError::NoPlane { .. })
+    ));
+    // Only missing points.
+    assert!(matches!(
+        refine_pose(&vec![[0.0; 3]; 1000], &gt, &bin(), &cfg),
+        Err(GeomError::NoPlane { .. })
+    ));
+    // Points far from the posed bin.
+    let far: Vec<[f32; 3]> = (0..2000)
+        .map(|i| [5000.0 + i as f32, 0.0, 9000.0])
+        .collect();
+    assert!(matches!(
+        refine_pose(&far, &gt, &bin(), &cfg),
+        Err(GeomError::NoPlane { .. })
+    ));
+    // A bad bin.
+    let bad = BinBox {
+        length_mm: -1.0,
+        width_mm: 400.0,
+        height_mm: 100.0,
+    };
+    assert!(matches!(
+        refine_pose(&far, &gt, &bad, &cfg),
+        Err(GeomError::NonPositiveBinSize { .. })
+    ));
+    // A non-finite start.
+    let nan = Pose::new(gt.rotation, Vector3::new(f64::NAN, 0.0, 0.0));
+    assert!(matches!(
+        refine_pose(&far, &nan, &bin(), &cfg),
+        Err(GeomError::NonFinite { .. })
+    ));
+}
+
+#[test]
+fn score_ranks_truth_above_shifted_poses() {
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 3.0, true, 4);
+    let cfg = RefineConfig::default();
+    let at_truth = score_pose(&pts, &gt, &bin(), &cfg).unwrap();
+    let (x, _, _) = gt.axes();
+    let shifted = Pose::new(gt.rotation, gt.translation_mm + 8.0 * x);
+    let off = score_pose(&pts, &shifted, &bin(), &cfg).unwrap();
+    assert!(at_truth.score > off.score, "{at_truth:?} vs {off:?}");
+    assert!(at_truth.coverage > 0.95);
+    assert!(at_truth.rim_inliers > 1000 && at_truth.wall_inliers > 100);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(12))]
+
+    /// Never worse than the start by its own score: either improved with a higher score, or the
+    /// start comes back unchanged.
+    #[test]
+    fn never_worse_than_start(seed in 0u64..1000, t in 0.0f64..150.0, r in 0.0f64..30.0) {
+        let gt = truth();
+        let pts = scene(&bin(), &gt, 6.0, true, seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let start = perturb(&gt, t, r, &mut rng);
+        if let Ok(out) = refine_pose(&pts, &start, &bin(), &RefineConfig::default()) {
+            if out.improved {
+                prop_assert!(out.fit.score > out.start_fit.score);
+            } else {
+                prop_assert_eq!(out.pose, start);
+                prop_assert_eq!(out.fit, out.start_fit);
+            }
+        }
+    }
+}
