@@ -3,7 +3,8 @@
 //! `out_proj.bias` `[d]`), written with differentiable candle ops.
 //!
 //! Tensors are batch-first (`[B, L, d]`) here, where PyTorch uses `[L, B, d]`; the arithmetic
-//! is the same. Softmax is `candle_nn::ops::softmax` (the `_last_dim` variant has no backward).
+//! is the same. Softmax is composed of ops ([`softmax_last_dim`]; candle's `softmax_last_dim`
+//! has no backward).
 
 use candle_core::{Tensor, D};
 use candle_nn::VarBuilder;
@@ -100,12 +101,22 @@ impl MultiheadAttention {
             let bias = (mask.to_dtype(scores.dtype())? * MASKED_SCORE)?.reshape((b, 1, 1, lk))?;
             scores = scores.broadcast_add(&bias)?;
         }
-        let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let weights = softmax_last_dim(&scores)?;
         let weights = self.dropout.forward(&weights, train)?;
         let out = weights.matmul(&v)?; // [B, h, Lq, hd]
         let out = out.transpose(1, 2)?.contiguous()?.reshape((b, lq, d))?;
         self.out_proj.forward(&out)
     }
+}
+
+/// Softmax over the last axis that backpropagates. The row maximum subtracted for stability
+/// is detached: softmax does not depend on it, so its exact gradient contribution is zero, and
+/// skipping the max's backward saves a large share of the attention's backward pass.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let sum = e.sum_keepdim(D::Minus1)?;
+    Ok(e.broadcast_div(&sum)?)
 }
 
 #[cfg(test)]
