@@ -10,7 +10,6 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use bin_synth::{write_dataset, DatasetSpec, SynthConfig};
-use indicatif::{ProgressBar, ProgressStyle};
 
 /// The default dataset's folder, relative to the repository root (git-ignored).
 pub const DEFAULT_DATASET_DIR: &str = "data/synth";
@@ -46,10 +45,9 @@ pub fn ensure_default_dataset(root: &Path) -> Result<()> {
         previews: false,
         exr_compression: bin_synth::dataset::DEFAULT_EXR_COMPRESSION,
     };
-    let bar = ProgressBar::new(u64::from((VAL_SCENES + TEST_SCENES) * VIEWS));
-    bar.set_style(
-        ProgressStyle::with_template("synth {bar:40} {pos}/{len} scans ({per_sec}, eta {eta})")
-            .context("progress template")?,
+    let bar = binpose::progress::bar(
+        u64::from((VAL_SCENES + TEST_SCENES) * VIEWS),
+        "synth {bar:40} {pos}/{len} scans ({per_sec}, eta {eta})",
     );
     let start = Instant::now();
     let report = write_dataset(&spec, &|| bar.inc(1))

@@ -10,7 +10,6 @@ use binpose::evaluate::{
 };
 use binpose::model::default_model_dir;
 use binpose::pipeline::{Estimator, SolverKind};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::defaults::{ensure_default_dataset, DEFAULT_DATASET_DIR};
 
@@ -101,12 +100,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         .unwrap_or_else(|| crate::repo_root().join("target/eval").join(&args.split));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
 
-    let bar = ProgressBar::new(n as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "eval {bar:40} {pos}/{len} scans ({per_sec}, eta {eta}) {msg}",
-        )
-        .context("progress template")?,
+    let bar = binpose::progress::bar(
+        n as u64,
+        "eval {bar:40} {pos}/{len} scans ({per_sec}, eta {eta}) {msg}",
     );
     let results = evaluate(&mut est, &dataset, split, &solvers, |r| {
         bar.inc(1);
@@ -115,7 +111,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .iter()
             .find(|(_, o)| matches!(o, SolverOutcome::Failed(_)))
         {
-            bar.println(format!("{}/{}: {why}", r.scene, r.scan_id));
+            binpose::progress::say(&bar, format!("{}/{}: {why}", r.scene, r.scan_id));
         }
     });
     bar.finish_and_clear();

@@ -5,10 +5,12 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_torch;
 mod defaults;
 mod eval;
 mod split;
 mod synth;
+mod train;
 
 /// binpose project tasks.
 #[derive(Parser)]
@@ -24,8 +26,12 @@ enum Command {
     Synth(synth::SynthArgs),
     /// Re-split a dataset.json by scene into train/val/test.
     Split(split::SplitArgs),
+    /// Train the detector with the paper's staged schedule (CPU or paper preset).
+    Train(train::TrainArgs),
     /// Evaluate a model on a dataset split (both pose solvers, report, CSV, pictures).
     Eval(eval::EvalArgs),
+    /// Time candle against PyTorch on the same network (benches/torch/letr_bench.py), interleaved.
+    BenchTorch(bench_torch::BenchTorchArgs),
 }
 
 /// The repository root (xtask lives in `ROOT/xtask`).
@@ -42,5 +48,7 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(args) => synth::run(args),
         Command::Split(args) => split::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Train(args) => train::run(args),
+        Command::BenchTorch(args) => bench_torch::run(args),
     }
 }

@@ -12,4 +12,5 @@ pub mod evaluate;
 pub mod io;
 pub mod model;
 pub mod pipeline;
+pub mod progress;
 pub mod render;

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use bin_cloud::StructuredCloud;
+use bin_cloud::{Normalization, StructuredCloud};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
 use binpose_geom::{pose_from_segments, Pose, Segment3};
 use candle_core::{Device, Tensor};
@@ -114,50 +114,76 @@ impl Estimator {
     /// normalises `cloud` into the network input `[1, 3, H, W]`.
     pub fn input_tensor(&mut self, cloud: &StructuredCloud) -> Result<Tensor> {
         let (w, h) = (self.card.config.input_width, self.card.config.input_height);
-        let mut buf = vec![0f32; 3 * w * h];
-        self.card
-            .normalization
-            .fit_normalize_into(cloud, w, h, &mut self.scratch, &mut buf)?;
-        Ok(Tensor::from_vec(buf, (1, 3, h, w), &self.device)?)
+        input_tensor(
+            cloud,
+            &self.card.normalization,
+            w,
+            h,
+            &mut self.scratch,
+            &self.device,
+        )
     }
 
     /// Runs the network on a scan: segments in camera-frame mm with their scores.
     pub fn detect(&mut self, cloud: &StructuredCloud) -> Result<Detections> {
-        if cloud.valid_count() == 0 {
-            bail!("the scan has no valid points");
-        }
         let x = self.input_tensor(cloud)?;
-        let out = self.detector.infer(&x)?;
-        let probs = candle_nn::ops::softmax(&out.pred_logits, 2)?;
-        let probs: Vec<Vec<f32>> = probs.squeeze(0)?.to_vec2()?;
-        let lines: Vec<Vec<f32>> = out.pred_lines.squeeze(0)?.to_vec2()?;
-        let norm = &self.card.normalization;
-        let mut dets: Vec<([f64; 6], f64)> = lines
-            .iter()
-            .zip(&probs)
-            .map(|(l, p)| {
-                let mut s = [0f64; 6];
-                for (k, v) in s.iter_mut().enumerate() {
-                    *v = l.get(k).copied().unwrap_or(f32::NAN) as f64;
-                }
-                (
-                    norm.denormalize_segment(&s),
-                    p.first().copied().unwrap_or(0.0) as f64,
-                )
-            })
-            .collect();
-        if dets
-            .iter()
-            .any(|(s, p)| !p.is_finite() || s.iter().any(|v| !v.is_finite()))
-        {
-            bail!("the network produced non-finite outputs");
-        }
-        dets.sort_by(|a, b| b.1.total_cmp(&a.1));
-        Ok(Detections {
-            segments_mm: dets.iter().map(|d| d.0).collect(),
-            scores: dets.iter().map(|d| d.1).collect(),
-        })
+        detections_from_input(&self.detector, &x, &self.card.normalization)
     }
+}
+
+/// Resizes and normalises `cloud` into a `[1, 3, height, width]` input; `scratch` is reused.
+pub fn input_tensor(
+    cloud: &StructuredCloud,
+    normalization: &Normalization,
+    width: usize,
+    height: usize,
+    scratch: &mut Vec<[f32; 3]>,
+    device: &Device,
+) -> Result<Tensor> {
+    if cloud.valid_count() == 0 {
+        bail!("the scan has no valid points");
+    }
+    let mut buf = vec![0f32; 3 * width * height];
+    normalization.fit_normalize_into(cloud, width, height, scratch, &mut buf)?;
+    Ok(Tensor::from_vec(buf, (1, 3, height, width), device)?)
+}
+
+/// Runs `detector` on one prepared input `[1, 3, H, W]` and maps its segments back to
+/// camera-frame mm with `normalization`, best score first.
+pub fn detections_from_input(
+    detector: &Detector,
+    x: &Tensor,
+    normalization: &Normalization,
+) -> Result<Detections> {
+    let out = detector.infer(x)?;
+    let probs = candle_nn::ops::softmax(&out.pred_logits, 2)?;
+    let probs: Vec<Vec<f32>> = probs.squeeze(0)?.to_vec2()?;
+    let lines: Vec<Vec<f32>> = out.pred_lines.squeeze(0)?.to_vec2()?;
+    let mut dets: Vec<([f64; 6], f64)> = lines
+        .iter()
+        .zip(&probs)
+        .map(|(l, p)| {
+            let mut s = [0f64; 6];
+            for (k, v) in s.iter_mut().enumerate() {
+                *v = l.get(k).copied().unwrap_or(f32::NAN) as f64;
+            }
+            (
+                normalization.denormalize_segment(&s),
+                p.first().copied().unwrap_or(0.0) as f64,
+            )
+        })
+        .collect();
+    if dets
+        .iter()
+        .any(|(s, p)| !p.is_finite() || s.iter().any(|v| !v.is_finite()))
+    {
+        bail!("the network produced non-finite outputs");
+    }
+    dets.sort_by(|a, b| b.1.total_cmp(&a.1));
+    Ok(Detections {
+        segments_mm: dets.iter().map(|d| d.0).collect(),
+        scores: dets.iter().map(|d| d.1).collect(),
+    })
 }
 
 /// Solves the pose of a bin of `size` from detections.

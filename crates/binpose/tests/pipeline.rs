@@ -1,7 +1,6 @@
 //! The scan -> pose pipeline on a tiny untrained network: bundle loading, input preparation,
 //! detection in millimetres, both solvers, and clear errors for mismatched bundles.
 
-
 #![allow(clippy::unwrap_used)]
 use std::path::Path;
 

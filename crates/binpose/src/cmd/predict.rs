@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use bin_cloud::BinCatalog;
 use binpose::model::default_model_dir;
 use binpose::pipeline::{solve, BinSize, Detections, Estimate, Estimator, SolverKind};
+use binpose::progress::{self, say};
 use binpose::render::{bin_box_edges_mm, draw_scan, write_scene_ply, Overlay};
 use binpose_viz::Rgb;
 use serde::Serialize;
@@ -138,12 +139,9 @@ pub fn run(args: PredictArgs) -> Result<()> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating folder {}", dir.display()))?;
     }
-    let bar = indicatif::ProgressBar::new(scans.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} scans {per_sec} eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    let bar = progress::bar(
+        scans.len() as u64,
+        "{bar:40} {pos}/{len} scans {per_sec} eta {eta} {msg}",
     );
     let mut failures = 0usize;
     for scan in &scans {
@@ -152,17 +150,20 @@ pub fn run(args: PredictArgs) -> Result<()> {
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
         match predict_one(&mut est, scan, &size, &args, Some(&stem)) {
-            Ok(out) => bar.println(format!(
-                "{}  t = [{:.1}, {:.1}, {:.1}] mm  residual {:.1} mm",
-                scan.display(),
-                out.translation_mm[0],
-                out.translation_mm[1],
-                out.translation_mm[2],
-                out.residual_mm
-            )),
+            Ok(out) => say(
+                &bar,
+                format!(
+                    "{}  t = [{:.1}, {:.1}, {:.1}] mm  residual {:.1} mm",
+                    scan.display(),
+                    out.translation_mm[0],
+                    out.translation_mm[1],
+                    out.translation_mm[2],
+                    out.residual_mm
+                ),
+            ),
             Err(e) => {
                 failures += 1;
-                bar.println(format!("{}: error: {e:#}", scan.display()));
+                say(&bar, format!("{}: error: {e:#}", scan.display()));
             }
         }
         bar.inc(1);

@@ -1,0 +1,468 @@
+//! `cargo xtask train`: the staged training schedule (crate `binpose-train`), validation pose
+//! metrics, learning curves, and the model bundle that `binpose predict` and `cargo xtask eval`
+//! load.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use bin_cloud::{Dataset, Normalization, Split, StructuredCloud};
+use binpose::model::{ModelCard, CARD_FILE, MODEL_FORMAT, WEIGHTS_FILE};
+use binpose::pipeline::{detections_from_input, input_tensor, solve, BinSize, SolverKind};
+use binpose::progress::say;
+use binpose_train::{
+    train, DatasetSource, EpochRecord, Progress, TrainConfig, TrainHooks, TrainOptions,
+};
+use binpose_viz::plot::LinePlot;
+use candle_core::Device;
+use indicatif::ProgressBar;
+use linedet3d::Detector;
+use nalgebra::{Matrix3, Vector3};
+
+use crate::defaults::{ensure_default_dataset, DEFAULT_DATASET_DIR};
+
+/// Training presets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// The CPU preset (96 x 128 input, small ResNet-18, d = 64; see `TrainConfig::cpu`).
+    Cpu,
+    /// The paper's schedule and network (ResNet-50, 386 x 516; meant for a GPU).
+    Paper,
+}
+
+/// Arguments of `cargo xtask train`.
+///
+/// Runs the paper's staged schedule: stage 1 the coarse model, stage 2 the fine model on the
+/// frozen stage-1 network, stage 3 focal-loss fine-tuning at a fixed low rate. Training samples
+/// stream from bin-synth (a fresh scene for every sample) unless `--dataset` adds a dataset in
+/// the published layout (mixed at `--dataset-fraction`, or alone with `--no-synth`). Every
+/// epoch writes an atomic checkpoint; `--resume` continues a killed run where it stopped.
+/// The output folder ends up a model bundle (model.json + model.safetensors) with the log
+/// (train_log.jsonl) and the learning curves (curves.png).
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Preset of network and schedule.
+    #[arg(long, value_enum, default_value_t = Preset::Cpu)]
+    pub preset: Preset,
+    /// Output folder (default: target/train/PRESET).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from OUT/checkpoint.safetensors.
+    #[arg(long)]
+    pub resume: bool,
+    /// Initialise from a DETR or LETR3D checkpoint (.pth zip format or .safetensors): every
+    /// tensor whose name and shape match is taken.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// A dataset in the published layout to train on (its train split).
+    #[arg(long, requires = "lines_dir")]
+    pub dataset: Option<PathBuf>,
+    /// Line annotations folder of --dataset.
+    #[arg(long)]
+    pub lines_dir: Option<PathBuf>,
+    /// With --dataset and the stream: fraction of samples from the dataset.
+    #[arg(long, default_value_t = 0.5)]
+    pub dataset_fraction: f64,
+    /// Train on --dataset alone (no synthetic stream).
+    #[arg(long, requires = "dataset")]
+    pub no_synth: bool,
+    /// Stages to run, e.g. `1` or `1,2,3` (default: all of the preset's).
+    #[arg(long, value_delimiter = ',')]
+    pub stages: Option<Vec<u8>>,
+    /// Override the epochs of each stage run, in order (e.g. `60,20,5`).
+    #[arg(long, value_delimiter = ',')]
+    pub epochs: Option<Vec<usize>>,
+    /// Override the samples per epoch.
+    #[arg(long)]
+    pub samples_per_epoch: Option<usize>,
+    /// Override the batch size.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Master seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Validation pose metrics every N epochs on the validation split (0: never).
+    #[arg(long, default_value_t = 5)]
+    pub pose_every: usize,
+    /// At most this many validation scans for the pose metrics.
+    #[arg(long, default_value_t = 100)]
+    pub pose_scans: usize,
+    /// Write the training configuration as JSON and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+/// A validation scan held in memory.
+struct ValScan {
+    cloud: StructuredCloud,
+    size: BinSize,
+    r_gt: Matrix3<f64>,
+    t_gt: Vector3<f64>,
+}
+
+struct Hooks {
+    bar: ProgressBar,
+    val: Vec<ValScan>,
+    pose_every: usize,
+    epoch_in_run: usize,
+    width: usize,
+    height: usize,
+}
+
+impl TrainHooks for Hooks {
+    fn progress(&mut self, event: &Progress<'_>) {
+        match event {
+            Progress::StageStart {
+                stage,
+                epochs,
+                start_epoch,
+                steps_per_epoch,
+                trainable_params,
+            } => {
+                say(&self.bar, format!(
+                    "stage {stage}: epochs {start_epoch}..{epochs}, {steps_per_epoch} steps/epoch, {trainable_params} trainable parameters"
+                ));
+                self.bar.set_length(*steps_per_epoch as u64);
+                self.bar.set_position(0);
+            }
+            Progress::Step {
+                stage,
+                epoch,
+                step,
+                steps,
+                loss,
+                ..
+            } => {
+                self.bar.set_length(*steps as u64);
+                self.bar.set_position(*step as u64 + 1);
+                self.bar
+                    .set_message(format!("stage {stage} epoch {epoch} loss {loss:.4}"));
+            }
+            Progress::EpochEnd(rec) => {
+                self.epoch_in_run += 1;
+                say(&self.bar, epoch_line(rec));
+            }
+        }
+    }
+
+    fn validate(
+        &mut self,
+        _stage: u8,
+        epoch: usize,
+        detector: &Detector,
+        normalization: &Normalization,
+    ) -> binpose_train::Result<Option<serde_json::Value>> {
+        if self.pose_every == 0 || self.val.is_empty() || (epoch + 1) % self.pose_every != 0 {
+            return Ok(None);
+        }
+        Ok(Some(self.pose_metrics(detector, normalization)))
+    }
+}
+
+impl Hooks {
+    fn pose_metrics(
+        &self,
+        detector: &Detector,
+        normalization: &Normalization,
+    ) -> serde_json::Value {
+        let mut scratch = Vec::new();
+        let mut out = serde_json::Map::new();
+        for solver in [SolverKind::Paper, SolverKind::Robust] {
+            let (mut te, mut re, mut failed) = (Vec::new(), Vec::new(), 0usize);
+            for v in &self.val {
+                let errs = input_tensor(
+                    &v.cloud,
+                    normalization,
+                    self.width,
+                    self.height,
+                    &mut scratch,
+                    &Device::Cpu,
+                )
+                .and_then(|x| detections_from_input(detector, &x, normalization))
+                .and_then(|d| solve(&d, &v.size, solver))
+                .and_then(|e| {
+                    Ok(pose_metrics::pose_errors(
+                        &v.r_gt,
+                        &v.t_gt,
+                        e.pose.rotation.matrix(),
+                        &e.pose.translation_mm,
+                    )?)
+                });
+                match errs {
+                    Ok(e) => {
+                        te.push(e.e_te_cm);
+                        re.push(e.e_re_deg);
+                    }
+                    Err(_) => failed += 1,
+                }
+            }
+            let mean = |v: &[f64]| {
+                if v.is_empty() {
+                    f64::NAN
+                } else {
+                    v.iter().sum::<f64>() / v.len() as f64
+                }
+            };
+            let median = |v: &[f64]| pose_metrics::Stats::of(v).map_or(f64::NAN, |s| s.median);
+            out.insert(
+                solver.name().to_string(),
+                serde_json::json!({
+                    "mean_ete_cm": mean(&te), "median_ete_cm": median(&te),
+                    "mean_ere_deg": mean(&re), "median_ere_deg": median(&re),
+                    "failures": failed,
+                }),
+            );
+        }
+        serde_json::Value::Object(out)
+    }
+}
+
+fn epoch_line(rec: &EpochRecord) -> String {
+    let mut line = format!(
+        "stage {} epoch {:>3}: loss {:.4}  val {}  {:.1} samples/s  {:.0} s",
+        rec.stage,
+        rec.epoch,
+        rec.loss,
+        rec.val_loss.map_or("-".to_string(), |v| format!("{v:.4}")),
+        rec.samples_per_second,
+        rec.seconds
+    );
+    if let Some(v) = &rec.validation {
+        for s in ["paper", "robust"] {
+            if let (Some(te), Some(re)) =
+                (v[s]["mean_ete_cm"].as_f64(), v[s]["mean_ere_deg"].as_f64())
+            {
+                line.push_str(&format!("  {s} {te:.2} cm / {re:.2} deg"));
+            }
+        }
+    }
+    line
+}
+
+fn load_val(dataset: &Dataset, limit: usize) -> Result<Vec<ValScan>> {
+    let mut out = Vec::new();
+    let n = dataset.len(Split::Val).min(limit);
+    // Spread the chosen scans over the split's scenes.
+    let step = (dataset.len(Split::Val) / n.max(1)).max(1);
+    for i in (0..dataset.len(Split::Val)).step_by(step).take(n) {
+        let s = dataset.load(Split::Val, i)?;
+        let m = s.transform_bin_to_camera;
+        let d = &s.info.bin_dimensions;
+        let (l, w) = (d.length_mm(), d.width_mm());
+        out.push(ValScan {
+            size: BinSize {
+                height_mm: s.bin_height_mm,
+                top_mm: (l > 0.0 && w > 0.0).then_some([l.max(w), l.min(w)]),
+            },
+            r_gt: Matrix3::new(
+                m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+            ),
+            t_gt: Vector3::new(m[0][3], m[1][3], m[2][3]),
+            cloud: s.cloud,
+        });
+    }
+    Ok(out)
+}
+
+/// The training configuration the arguments ask for.
+fn config(args: &TrainArgs) -> Result<TrainConfig> {
+    let mut cfg = match args.preset {
+        Preset::Cpu => TrainConfig::cpu(),
+        Preset::Paper => TrainConfig::paper(),
+    };
+    if let Some(stages) = &args.stages {
+        cfg.stages.retain(|s| stages.contains(&s.stage));
+        if cfg.stages.is_empty() {
+            bail!("--stages {stages:?}: the preset has stages 1, 2 and 3");
+        }
+    }
+    if let Some(epochs) = &args.epochs {
+        if epochs.len() != cfg.stages.len() {
+            bail!(
+                "--epochs has {} values for {} stages",
+                epochs.len(),
+                cfg.stages.len()
+            );
+        }
+        for (s, &e) in cfg.stages.iter_mut().zip(epochs) {
+            s.epochs = e;
+        }
+    }
+    if let Some(n) = args.samples_per_epoch {
+        cfg.data.samples_per_epoch = n;
+    }
+    if let Some(b) = args.batch_size {
+        cfg.batch_size = b;
+    }
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    if let Some(ds) = &args.dataset {
+        let lines = args
+            .lines_dir
+            .clone()
+            .context("--dataset needs --lines-dir")?;
+        cfg.data.dataset = Some(DatasetSource {
+            dataset_json: ds.clone(),
+            lines_dir: lines,
+        });
+        cfg.data.dataset_fraction = if args.no_synth {
+            1.0
+        } else {
+            args.dataset_fraction
+        };
+        if args.no_synth {
+            cfg.data.synth = None;
+        }
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Runs `cargo xtask train`.
+pub fn run(args: TrainArgs) -> Result<()> {
+    let cfg = config(&args)?;
+    if args.print_config {
+        println!("{}", serde_json::to_string_pretty(&cfg)?);
+        return Ok(());
+    }
+    let preset = match args.preset {
+        Preset::Cpu => "cpu",
+        Preset::Paper => "paper",
+    };
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| crate::repo_root().join("target/train").join(preset));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+
+    // Validation scans for the pose metrics: the user's dataset's val split, else the default
+    // synthetic held-out scenes.
+    let val_dataset = match (&args.dataset, &args.lines_dir) {
+        (Some(d), Some(l)) => Dataset::open(d, l)?,
+        _ => {
+            let root = crate::repo_root().join(DEFAULT_DATASET_DIR);
+            ensure_default_dataset(&root)?;
+            Dataset::open(&root.join("dataset.json"), &root.join("lines"))?
+        }
+    };
+    let val = if args.pose_every > 0 {
+        load_val(&val_dataset, args.pose_scans)?
+    } else {
+        Vec::new()
+    };
+
+    let bar = binpose::progress::bar(1, "{bar:30} {pos}/{len} steps ({per_sec}, eta {eta}) {msg}");
+    let mut hooks = Hooks {
+        bar,
+        val,
+        pose_every: args.pose_every,
+        epoch_in_run: 0,
+        width: cfg.network.input_width,
+        height: cfg.network.input_height,
+    };
+    let mut opts = TrainOptions::new(&out);
+    opts.resume = args.resume;
+    opts.init = args.init.clone();
+    let start = Instant::now();
+    let summary = train(cfg.clone(), opts, &mut hooks)
+        .with_context(|| format!("training into {}", out.display()))?;
+    hooks.bar.finish_and_clear();
+    let seconds = start.elapsed().as_secs_f64();
+
+    let last_stage = cfg.stages.last().map_or(1, |s| s.network_stage());
+    let card = ModelCard {
+        format: MODEL_FORMAT.to_string(),
+        stage: last_stage,
+        config: cfg.network_for(cfg.stages.last().context("no stages")?),
+        normalization: summary.normalization,
+        training: serde_json::json!({
+            "preset": preset,
+            "stages": cfg.stages,
+            "batch_size": cfg.batch_size,
+            "samples_per_epoch": cfg.data.samples_per_epoch,
+            "seed": cfg.seed,
+            "epochs_logged": summary.epochs.len(),
+            "wall_seconds_this_run": seconds,
+            "machine": machine(),
+        }),
+    };
+    if summary.model_path != out.join(WEIGHTS_FILE) {
+        std::fs::copy(&summary.model_path, out.join(WEIGHTS_FILE))?;
+    }
+    card.write(&out.join(CARD_FILE))?;
+    plot_curves(&summary.epochs, &out.join("curves.png"))?;
+    println!(
+        "trained in {:.1} min; model bundle {} (model.json, model.safetensors, train_log.jsonl, curves.png)",
+        seconds / 60.0,
+        out.display()
+    );
+    Ok(())
+}
+
+fn machine() -> String {
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_default();
+    format!("{cpus} cores, {model}")
+}
+
+/// Training loss, validation loss and validation pose error per epoch, as a PNG.
+pub fn plot_curves(epochs: &[EpochRecord], path: &Path) -> Result<()> {
+    let x = |i: usize| i as f64 + 1.0;
+    let loss: Vec<(f64, f64)> = epochs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (x(i), r.loss))
+        .collect();
+    let val: Vec<(f64, f64)> = epochs
+        .iter()
+        .enumerate()
+        .filter_map(|(i, r)| r.val_loss.map(|v| (x(i), v)))
+        .collect();
+    let losses = LinePlot {
+        log_y: true,
+        ..LinePlot::new("training", "epoch (all stages)", "loss")
+    }
+    .with_series("train loss", loss)
+    .with_series("val loss", val);
+    let pick = |solver: &str, key: &str| -> Vec<(f64, f64)> {
+        epochs
+            .iter()
+            .enumerate()
+            .filter_map(|(i, r)| {
+                r.validation
+                    .as_ref()
+                    .and_then(|v| v[solver][key].as_f64())
+                    .filter(|v| v.is_finite())
+                    .map(|v| (x(i), v))
+            })
+            .collect()
+    };
+    let pose = LinePlot::new("validation pose error", "epoch (all stages)", "cm / deg")
+        .with_series("paper e_TE cm", pick("paper", "mean_ete_cm"))
+        .with_series("paper e_RE deg", pick("paper", "mean_ere_deg"))
+        .with_series("robust e_TE cm", pick("robust", "mean_ete_cm"))
+        .with_series("robust e_RE deg", pick("robust", "mean_ere_deg"));
+    let a = losses.render(720, 360)?;
+    let b = pose.render(720, 360)?;
+    let mut img = binpose_viz::RgbImage::new(720, 720, binpose_viz::Rgb::WHITE)?;
+    for (off, part) in [(0usize, &a), (360usize, &b)] {
+        for y in 0..part.height() {
+            for xx in 0..part.width() {
+                if let Some(c) = part.get(xx, y) {
+                    img.put(xx as i64, (y + off) as i64, c);
+                }
+            }
+        }
+    }
+    img.save_png(path)?;
+    Ok(())
+}
