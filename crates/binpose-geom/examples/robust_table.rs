@@ -6,7 +6,7 @@
 #[path = "../tests/common/mod.rs"]
 mod common;
 
-use binpose_geom::robust::robust_pose_with_dimensions;
+use binpose_geom::robust::{robust_pose_from_segments, robust_pose_with_dimensions};
 use binpose_geom::{pose_from_segments, RobustConfig};
 use common::*;
 use rand::SeedableRng;
@@ -21,7 +21,7 @@ fn main() {
     println!("|---|---|---:|---:|---:|---:|---:|---:|");
     for sc in Scenario::ALL {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let (mut paper, mut robust) = (Vec::new(), Vec::new());
+        let (mut paper, mut robust, mut estimated) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..trials {
             let t = make_trial(&mut rng, sc, noise);
             paper.push(
@@ -34,8 +34,17 @@ fn main() {
                     .ok()
                     .map(|f| pose_error(&f.pose, &t.pose)),
             );
+            estimated.push(
+                robust_pose_from_segments(&t.segments, &t.scores, t.dims.height_mm, None, &cfg)
+                    .ok()
+                    .map(|f| pose_error(&f.pose, &t.pose)),
+            );
         }
-        for (name, e) in [("paper", &paper), ("robust", &robust)] {
+        for (name, e) in [
+            ("paper", &paper),
+            ("robust, size given", &robust),
+            ("robust, size estimated", &estimated),
+        ] {
             let s = tally(e);
             println!(
                 "| {} | {name} | {:.2} | {:.2} | {:.3} | {:.3} | {:.1}% | {} |",
