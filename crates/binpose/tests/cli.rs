@@ -164,3 +164,59 @@ fn failed_run_keeps_an_existing_output() {
     // No temporary file left behind.
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
 }
+
+#[test]
+fn detect_raw_reproduces_pytorch_outputs_from_a_pth() {
+    let dir = tempfile::tempdir().unwrap();
+    let fx = repo().join("fixtures/linedet3d");
+    let out_path = dir.path().join("out.safetensors");
+    let out = run(&[
+        "detect-raw",
+        "--weights",
+        fx.join("tiny_zip.pth").to_str().unwrap(),
+        "--config",
+        fx.join("tiny_config.json").to_str().unwrap(),
+        "--stage",
+        "1",
+        "--input",
+        fx.join("tiny_io.safetensors").to_str().unwrap(),
+        "--output",
+        out_path.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let dev = candle_core::Device::Cpu;
+    let got = candle_core::safetensors::load(&out_path, &dev).unwrap();
+    let want = candle_core::safetensors::load(fx.join("tiny_io.safetensors"), &dev).unwrap();
+    for key in ["pred_logits", "pred_lines"] {
+        let a: Vec<f32> = got[key].flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = want[key].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a.len(), b.len(), "{key}");
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        let err = a
+            .iter()
+            .zip(&b)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(err / scale < 1e-4, "{key}: relative error {}", err / scale);
+    }
+    // A stage the weights were not made for is a clear error, and the output stays absent.
+    let bad = dir.path().join("bad.safetensors");
+    let out = run(&[
+        "detect-raw",
+        "--weights",
+        fx.join("tiny_zip.pth").to_str().unwrap(),
+        "--config",
+        fx.join("tiny_config.json").to_str().unwrap(),
+        "--stage",
+        "2",
+        "--input",
+        fx.join("tiny_io.safetensors").to_str().unwrap(),
+        "--output",
+        bad.to_str().unwrap(),
+    ]);
+    assert_one_line_error(&out, "tiny_zip.pth");
+    assert!(!bad.exists());
+}
