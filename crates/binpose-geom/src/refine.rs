@@ -69,6 +69,8 @@ pub struct RefineConfig {
     pub square_ratio: f64,
     /// Try in-plane offsets of the start when the best fit's coverage is below this.
     pub min_coverage: f64,
+    /// ... or when its score is below this.
+    pub min_score: f64,
     /// Offsets tried then: this shift (mm) along each bin axis and this yaw (degrees) each way.
     pub offset_mm: f64,
     /// Yaw of the offset hypotheses (degrees).
@@ -96,6 +98,7 @@ impl Default for RefineConfig {
             max_tilt_deg: 25.0,
             square_ratio: 0.15,
             min_coverage: 0.6,
+            min_score: 0.35,
             offset_mm: 40.0,
             offset_yaw_deg: 12.0,
             min_points: 40,
@@ -289,27 +292,42 @@ fn irls_plane(points: &[Vector3<f64>], start: PlaneZ, c: f64, iterations: usize)
     plane
 }
 
-/// RANSAC over the band points: the highest plane among those with at least 30% of the best
-/// support, normals within `max_tilt` of the bin's z axis.
+/// RANSAC over the band points for the rim's plane, normals within `max_tilt` of the bin's z
+/// axis. A candidate scores by how much of the outline its inliers cover (angular sectors
+/// around the bin's centre, so a distractor's top beside one side scores little) less the
+/// sectors holding points up to `above_mm` above it (the rim is the bin's top: the floor, a
+/// pallet, a flange or a plane cutting through the walls all have rim or wall points above
+/// them); ties go to the larger inlier count.
 fn ransac_top_plane(
     points: &[Vector3<f64>],
+    geo: &Geometry,
     tol: f64,
     iterations: usize,
     max_tilt_deg: f64,
+    above_mm: f64,
     rng: &mut SplitMix,
 ) -> Option<PlaneZ> {
+    const SECTORS: usize = 128;
     if points.len() < 3 {
         return None;
     }
-    let eval_stride = points.len().div_ceil(1500).max(1);
+    let eval_stride = points.len().div_ceil(2000).max(1);
+    let eval: Vec<(Vector3<f64>, usize)> = points
+        .iter()
+        .step_by(eval_stride)
+        .map(|p| {
+            let a = (p.y / geo.half_w).atan2(p.x / geo.half_l);
+            let k = ((a + std::f64::consts::PI) / std::f64::consts::TAU * SECTORS as f64) as usize;
+            (*p, k.min(SECTORS - 1))
+        })
+        .collect();
     // Samples come from the upper half (by bin z) of the band: the rim is the bin's top, walls
     // and floors lie below it.
-    let mut by_z: Vec<Vector3<f64>> = points.to_vec();
-    by_z.sort_unstable_by(|a, b| b.z.total_cmp(&a.z));
-    by_z.truncate((by_z.len() / 2).max(3));
-    let pool = &by_z;
+    let mut pool: Vec<Vector3<f64>> = points.to_vec();
+    pool.sort_unstable_by(|a, b| b.z.total_cmp(&a.z));
+    pool.truncate((pool.len() / 2).max(3));
     let cos_max = max_tilt_deg.to_radians().cos();
-    let mut found: Vec<(usize, PlaneZ)> = Vec::with_capacity(iterations);
+    let mut best: Option<((i64, usize), PlaneZ)> = None;
     for _ in 0..iterations {
         let (p0, p1, p2) = (
             pool[rng.below(pool.len())],
@@ -332,36 +350,27 @@ fn ransac_top_plane(
         };
         // Vertical distance threshold scaled to a perpendicular one.
         let vtol = tol / n.z;
-        // Support minus twice the points above the plane: the rim is the top of the bin, so a
-        // plane cutting through the walls (points above it) is penalised.
-        let (mut inl, mut above) = (0usize, 0usize);
-        for p in points.iter().step_by(eval_stride) {
+        let mut on = [false; SECTORS];
+        let mut over = [false; SECTORS];
+        let mut inliers = 0usize;
+        for (p, k) in &eval {
             let r = plane.residual(p);
             if r.abs() <= vtol {
-                inl += 1;
-            } else if r > vtol && r < 80.0 {
-                above += 1;
+                inliers += 1;
+                on[*k] = true;
+            } else if r > vtol && r < above_mm {
+                over[*k] = true;
             }
         }
-        found.push((inl.saturating_sub(2 * above), plane));
+        let score = (
+            on.iter().filter(|v| **v).count() as i64 - over.iter().filter(|v| **v).count() as i64,
+            inliers,
+        );
+        if inliers >= 3 && best.as_ref().is_none_or(|b| score > b.0) {
+            best = Some((score, plane));
+        }
     }
-    let best = found.iter().map(|f| f.0).max()?;
-    if best < 3 {
-        return None;
-    }
-    let threshold = (best as f64 * 0.3).ceil() as usize;
-    let winner = found.iter().find(|f| f.0 == best).map(|f| f.1)?;
-    let normal = |p: &PlaneZ| Vector3::new(-p.a, -p.b, 1.0).normalize();
-    let nw = normal(&winner);
-    // A well-supported plane parallel to the winner and above it is the rim (the winner was then
-    // the bin's floor, a pallet or the floor around).
-    let cos_par = 5.0f64.to_radians().cos();
-    found
-        .into_iter()
-        .filter(|f| f.0 >= threshold && normal(&f.1).dot(&nw) >= cos_par)
-        .map(|f| f.1)
-        .chain(std::iter::once(winner))
-        .max_by(|a, b| a.c.total_cmp(&b.c))
+    best.map(|b| b.1)
 }
 
 /// Move `pose` so that its top face lies on `plane` (given in the pose's bin frame), keeping the
@@ -567,15 +576,22 @@ fn step(
         });
     }
     let start = if search {
-        ransac_top_plane(&near, tol, cfg.ransac_iterations, cfg.max_tilt_deg, rng).ok_or_else(
-            || GeomError::NoPlane {
-                reason: format!(
-                    "no plane within {} deg of the start's z axis among {} rim-band point(s)",
-                    cfg.max_tilt_deg,
-                    near.len()
-                ),
-            },
-        )?
+        ransac_top_plane(
+            &near,
+            geo,
+            tol,
+            cfg.ransac_iterations,
+            cfg.max_tilt_deg,
+            (1.5 * geo.height).max(80.0),
+            rng,
+        )
+        .ok_or_else(|| GeomError::NoPlane {
+            reason: format!(
+                "no plane within {} deg of the start's z axis among {} rim-band point(s)",
+                cfg.max_tilt_deg,
+                near.len()
+            ),
+        })?
     } else {
         PlaneZ {
             a: 0.0,
@@ -583,11 +599,7 @@ fn step(
             c: geo.top_z,
         }
     };
-    let c = if search {
-        2.0 * tol
-    } else {
-        below.min(3.0 * tol)
-    };
+    let c = if search { 2.0 * tol } else { tol };
     let plane = irls_plane(&near, start, c, 4);
     let plane = irls_plane(&near, plane, tol, 3);
     // Last refits with a data-driven scale (MAD of the inliers): walls meeting the rim add
@@ -785,7 +797,7 @@ pub fn refine_pose(
     }
     let weak = best
         .as_ref()
-        .is_none_or(|b| b.2.coverage < cfg.min_coverage);
+        .is_none_or(|b| b.2.coverage < cfg.min_coverage || b.2.score < cfg.min_score);
     if weak {
         let (x, y, _) = initial.axes();
         let d = cfg.offset_mm;

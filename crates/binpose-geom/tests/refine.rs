@@ -1,3 +1,4 @@
+#![allow(clippy::unwrap_used)]
 //! Refinement against synthetic point sets: a bin's rim, walls, floor and clutter sampled
 //! analytically, seen by a camera looking down.
 
