@@ -288,11 +288,13 @@ impl ConvOp {
                 *slot = Some(Arc::new(T::to_cpu_storage_owned(col)));
             }
         } else {
-            let mut col = vec![zero; k * n];
-            for (xb, yb) in x.chunks_exact(g.x_len()).zip(y.chunks_exact_mut(g.y_len())) {
-                im2col(g, xb, &mut col);
-                sgemm(yb, false, wm, MatRef::row_major(&col, k, n), threads)?;
-            }
+            T::with_scratch(0, k * n, |col| -> Result<()> {
+                for (xb, yb) in x.chunks_exact(g.x_len()).zip(y.chunks_exact_mut(g.y_len())) {
+                    im2col(g, xb, col);
+                    sgemm(yb, false, wm, MatRef::row_major(col, k, n), threads)?;
+                }
+                Ok(())
+            })?;
         }
         self.epilogue(g, &mut y, extra);
         Ok(y)
@@ -445,38 +447,39 @@ impl ConvOp {
             with_slice::<T, _>(w, what, |ws| {
                 let mut dw = need_w.then(|| vec![zero; g.c_out * k]);
                 let mut dx = need_x.then(|| vec![zero; g.batch * g.x_len()]);
-                let mut scratch = Vec::new();
-                let mut dcol = Vec::new();
-                for b in 0..g.batch {
-                    let gb = &gacc[b * g.y_len()..(b + 1) * g.y_len()];
-                    let xb = &xs[b * g.x_len()..(b + 1) * g.x_len()];
-                    let gm = MatRef::row_major(gb, g.c_out, n);
-                    if let Some(dw) = dw.as_mut() {
-                        let col: &[T] = if g.is_pointwise() {
-                            xb
-                        } else if let Some(c) =
-                            cached.and_then(|c| c.get(b * k * n..(b + 1) * k * n))
-                        {
-                            c
-                        } else {
-                            scratch.resize(k * n, zero);
-                            im2col(&g, xb, &mut scratch);
-                            &scratch
-                        };
-                        sgemm(dw, b > 0, gm, MatRef::transposed(col, n, k), threads)?;
-                    }
-                    if let Some(dx) = dx.as_mut() {
-                        let dxb = &mut dx[b * g.x_len()..(b + 1) * g.x_len()];
-                        let wt = MatRef::transposed(ws, k, g.c_out);
-                        if g.is_pointwise() {
-                            sgemm(dxb, false, wt, gm, threads)?;
-                        } else {
-                            dcol.resize(k * n, zero);
-                            sgemm(&mut dcol, false, wt, gm, threads)?;
-                            col2im_add(&g, &dcol, dxb);
+                T::with_scratch(0, k * n, |scratch| {
+                    T::with_scratch(1, k * n, |dcol| -> Result<()> {
+                        for b in 0..g.batch {
+                            let gb = &gacc[b * g.y_len()..(b + 1) * g.y_len()];
+                            let xb = &xs[b * g.x_len()..(b + 1) * g.x_len()];
+                            let gm = MatRef::row_major(gb, g.c_out, n);
+                            if let Some(dw) = dw.as_mut() {
+                                let col: &[T] = if g.is_pointwise() {
+                                    xb
+                                } else if let Some(c) =
+                                    cached.and_then(|c| c.get(b * k * n..(b + 1) * k * n))
+                                {
+                                    c
+                                } else {
+                                    im2col(&g, xb, scratch);
+                                    scratch
+                                };
+                                sgemm(dw, b > 0, gm, MatRef::transposed(col, n, k), threads)?;
+                            }
+                            if let Some(dx) = dx.as_mut() {
+                                let dxb = &mut dx[b * g.x_len()..(b + 1) * g.x_len()];
+                                let wt = MatRef::transposed(ws, k, g.c_out);
+                                if g.is_pointwise() {
+                                    sgemm(dxb, false, wt, gm, threads)?;
+                                } else {
+                                    sgemm(dcol, false, wt, gm, threads)?;
+                                    col2im_add(&g, dcol, dxb);
+                                }
+                            }
                         }
-                    }
-                }
+                        Ok(())
+                    })
+                })?;
                 Ok((dx, dw))
             })
         })?;

@@ -5,9 +5,51 @@
 use candle_core::{bail, Result, WithDType};
 
 /// Element types the hand-written kernels support (f32 for speed, f64 for gradient checks).
-pub(crate) trait Elem: WithDType {}
-impl Elem for f32 {}
-impl Elem for f64 {}
+pub(crate) trait Elem: WithDType {
+    /// Runs `f` on a per-thread scratch buffer of exactly `len` elements, kept between calls
+    /// (so im2col/col2im matrices are not a fresh zero-filled allocation every call).
+    /// `slot` 0 or 1 picks one of two independent buffers (the backward pass needs both at
+    /// once). Contents on entry are unspecified: `f` must write every element it reads. If the
+    /// slot is already in use on this thread, `f` gets a fresh buffer instead.
+    fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
+}
+
+/// Runs `f` on the first `len` elements of `cell`'s buffer, growing it (never shrinking) as
+/// needed, or on a fresh buffer when the cell is already borrowed.
+fn with_cell<T: WithDType, R>(
+    cell: &std::cell::RefCell<Vec<T>>,
+    len: usize,
+    f: impl FnOnce(&mut [T]) -> R,
+) -> R {
+    match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, T::from_f64(0.0));
+            }
+            f(&mut buf[..len])
+        }
+        Err(_) => f(&mut vec![T::from_f64(0.0); len]),
+    }
+}
+
+macro_rules! elem_with_scratch {
+    ($t:ty) => {
+        impl Elem for $t {
+            fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
+                thread_local! {
+                    static SCRATCH: [std::cell::RefCell<Vec<$t>>; 2] =
+                        const { [std::cell::RefCell::new(Vec::new()), std::cell::RefCell::new(Vec::new())] };
+                }
+                SCRATCH.with(|cells| match cells.get(slot) {
+                    Some(cell) => with_cell(cell, len, f),
+                    None => f(&mut vec![<$t>::from_f64(0.0); len]),
+                })
+            }
+        }
+    };
+}
+elem_with_scratch!(f32);
+elem_with_scratch!(f64);
 
 /// A read-only strided view of a row-major or transposed matrix held in a slice.
 #[derive(Clone, Copy)]
