@@ -162,7 +162,12 @@ fn layout_of(header: &::exr::meta::header::Header) -> Option<ChannelLayout> {
 /// The header is read and checked first (one usable layer, size within
 /// [`crate::MAX_CLOUD_POINTS`]) so that a corrupt header never drives an allocation.
 pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
-    let meta = match catch_unwind(|| MetaData::read_from_file(path, false)) {
+    // One read of the whole file; header and pixels are decoded from memory (no second open,
+    // no buffered re-reads).
+    let bytes = std::fs::read(path).map_err(|e| CloudError::io(path, e))?;
+    let meta = match catch_unwind(|| {
+        MetaData::read_from_buffered(std::io::Cursor::new(bytes.as_slice()), false)
+    }) {
         Ok(Ok(meta)) => meta,
         Ok(Err(::exr::error::Error::Io(e))) => return Err(CloudError::io(path, e)),
         Ok(Err(e)) => return Err(CloudError::format(path, format!("not a readable EXR: {e}"))),
@@ -208,7 +213,7 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
             .all_channels()
             .all_layers()
             .all_attributes()
-            .from_file(path)
+            .from_buffered(std::io::Cursor::new(bytes.as_slice()))
     })) {
         Ok(Ok(image)) => image,
         Ok(Err(::exr::error::Error::Io(e))) => return Err(CloudError::io(path, e)),
