@@ -19,11 +19,13 @@
 //! 3. **Coarse to fine.** Steps 1-2 repeat with the in-plane band shrinking
 //!    ([`RefineConfig::bands_mm`]); the coarse steps run on a strided subsample, the last on (up
 //!    to [`RefineConfig::fine_max_points`]) full-resolution points.
-//! 4. **Hypotheses and the fit score.** The start pose, the 90 degree alternative when the top is
-//!    nearly square, and (when the best fit still covers little of the rim) in-plane offsets of
-//!    the start are refined; the result with the best [`FitQuality::score`] wins. The 180 degree
-//!    twin about z is the same rectangle (the fit is symmetric under it), so it needs no run of
-//!    its own. The start pose is scored the same way; when the refined pose does not score
+//! 4. **Hypotheses and the fit score.** The start pose and, when the top is nearly square,
+//!    its 90 degree alternative are refined; when the best fit is weak (coverage below
+//!    [`RefineConfig::min_coverage`] or score below [`RefineConfig::min_score`]), shifts, yaws
+//!    and tilts of the start, then of the best fit so far, are refined too. The result with the
+//!    best [`FitQuality::score`] wins. The 180 degree twin about z is the same rectangle (the fit
+//!    is symmetric under it), so it needs no run of its own. The start pose is scored the same
+//!    way; when the refined pose does not score
 //!    higher, the start comes back with `improved = false`.
 //!
 //! Points are camera-frame millimetres; `(0, 0, 0)` and non-finite points are missing and skipped.
@@ -67,13 +69,14 @@ pub struct RefineConfig {
     pub max_tilt_deg: f64,
     /// Refine the 90 degree alternative too when `(length - width) / length` is below this.
     pub square_ratio: f64,
-    /// Try in-plane offsets of the start when the best fit's coverage is below this.
+    /// Try offsets of the start (then of the best fit) when the best fit's coverage is below
+    /// this...
     pub min_coverage: f64,
     /// ... or when its score is below this.
     pub min_score: f64,
     /// Offsets tried then: this shift (mm) along each bin axis and this yaw (degrees) each way.
     pub offset_mm: f64,
-    /// Yaw of the offset hypotheses (degrees).
+    /// Yaw and tilts of the offset hypotheses (degrees).
     pub offset_yaw_deg: f64,
     /// Fewest band points the first step needs.
     pub min_points: usize,
@@ -98,7 +101,7 @@ impl Default for RefineConfig {
             max_tilt_deg: 25.0,
             square_ratio: 0.15,
             min_coverage: 0.6,
-            min_score: 0.35,
+            min_score: 0.5,
             offset_mm: 40.0,
             offset_yaw_deg: 12.0,
             min_points: 40,
@@ -742,6 +745,24 @@ fn run_hypothesis(
     Ok(pose)
 }
 
+/// Starts around `centre`: shifts along the bin's x and y axes, yaw and tilts each way.
+fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig) -> Vec<Pose> {
+    let (x, y, _) = centre.axes();
+    let d = cfg.offset_mm;
+    let a = cfg.offset_yaw_deg.to_radians();
+    let mut out = Vec::new();
+    for shift in [x * d, -x * d, y * d, -y * d] {
+        out.push(Pose::new(centre.rotation, centre.translation_mm + shift));
+    }
+    for axis in [Vector3::z_axis(), Vector3::x_axis(), Vector3::y_axis()] {
+        for s in [a, -a] {
+            let r = Rotation3::from_axis_angle(&axis, s);
+            out.push(Pose::new(centre.rotation * r, centre.translation_mm));
+        }
+    }
+    out
+}
+
 /// Refine a bin pose against a scan's points (see the module docs for the method).
 ///
 /// * `points`: camera-frame points (mm), any order (a structured cloud's row-major points work
@@ -795,24 +816,24 @@ pub fn refine_pose(
     for (k, h) in hypotheses.iter().enumerate() {
         try_one(k, h, &mut best);
     }
-    let weak = best
-        .as_ref()
-        .is_none_or(|b| b.2.coverage < cfg.min_coverage || b.2.score < cfg.min_score);
-    if weak {
-        let (x, y, _) = initial.axes();
-        let d = cfg.offset_mm;
-        let yaw = cfg.offset_yaw_deg.to_radians();
-        let mut offsets = Vec::new();
-        for shift in [x * d, -x * d, y * d, -y * d] {
-            offsets.push(Pose::new(initial.rotation, initial.translation_mm + shift));
+    let is_weak = |b: &Option<(usize, Pose, FitQuality)>| {
+        b.as_ref()
+            .is_none_or(|b| b.2.coverage < cfg.min_coverage || b.2.score < cfg.min_score)
+    };
+    // Weak fits: offsets around the start, then around the best pose so far.
+    let mut next = hypotheses.len();
+    for round in 0..2 {
+        if !is_weak(&best) {
+            break;
         }
-        for a in [yaw, -yaw] {
-            let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), a);
-            offsets.push(Pose::new(initial.rotation * rz, initial.translation_mm));
-        }
-        let base = hypotheses.len();
-        for (k, h) in offsets.iter().enumerate() {
-            try_one(base + k, h, &mut best);
+        let centre = match (round, &best) {
+            (1, Some(b)) => b.1,
+            _ => *initial,
+        };
+        let offsets = offset_hypotheses(&centre, cfg);
+        for h in &offsets {
+            try_one(next, h, &mut best);
+            next += 1;
         }
     }
     match best {
