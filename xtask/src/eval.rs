@@ -20,8 +20,12 @@ pub enum SolverChoice {
     Paper,
     /// The robust solver.
     Robust,
-    /// Both, side by side.
+    /// The refined solver (robust start refined on the scan's points).
+    Refined,
+    /// Paper and robust, side by side.
     Both,
+    /// Paper, robust and refined, side by side.
+    All,
 }
 
 /// Arguments of `cargo xtask eval`.
@@ -47,7 +51,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Pose solver(s).
-    #[arg(long, value_enum, default_value_t = SolverChoice::Both)]
+    #[arg(long, value_enum, default_value_t = SolverChoice::All)]
     pub solver: SolverChoice,
     /// Where to write the JSON report (default: OUT/report.json).
     #[arg(long)]
@@ -88,7 +92,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let solvers: Vec<SolverKind> = match args.solver {
         SolverChoice::Paper => vec![SolverKind::Paper],
         SolverChoice::Robust => vec![SolverKind::Robust],
+        SolverChoice::Refined => vec![SolverKind::Refined],
         SolverChoice::Both => vec![SolverKind::Paper, SolverKind::Robust],
+        SolverChoice::All => vec![SolverKind::Paper, SolverKind::Robust, SolverKind::Refined],
     };
     let n = dataset.len(split);
     if n == 0 {

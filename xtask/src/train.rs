@@ -179,7 +179,7 @@ impl Hooks {
                     &Device::Cpu,
                 )
                 .and_then(|x| detections_from_input(detector, &x, normalization))
-                .and_then(|d| solve(&d, &v.size, solver))
+                .and_then(|d| solve(&d, &v.size, solver, &v.cloud))
                 .and_then(|e| {
                     Ok(pose_metrics::pose_errors(
                         &v.r_gt,

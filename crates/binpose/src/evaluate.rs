@@ -111,7 +111,7 @@ pub fn evaluate(
         );
         let t_gt = Vector3::new(m[0][3], m[1][3], m[2][3]);
         for &solver in solvers {
-            let outcome = match solve(&dets, &size, solver) {
+            let outcome = match solve(&dets, &size, solver, &sample.cloud) {
                 Ok(e) => {
                     let r = e.pose.rotation.matrix();
                     match pose_errors(&r_gt, &t_gt, r, &e.pose.translation_mm) {

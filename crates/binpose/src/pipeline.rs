@@ -4,7 +4,9 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use bin_cloud::{Normalization, StructuredCloud};
+use binpose_geom::refine::{refine_pose, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
+use binpose_geom::BinDimensions;
 use binpose_geom::{pose_from_segments, Pose, Segment3};
 use candle_core::{Device, Tensor};
 use linedet3d::Detector;
@@ -21,6 +23,9 @@ pub enum SolverKind {
     Paper,
     /// Consensus plane and a rectangle of the bin's size fitted to all scored segments.
     Robust,
+    /// The robust (and the paper's) pose refined against the scan's own points at full
+    /// resolution: the bin's rim and outer walls (needs the scan).
+    Refined,
 }
 
 impl SolverKind {
@@ -29,6 +34,7 @@ impl SolverKind {
         match self {
             SolverKind::Paper => "paper",
             SolverKind::Robust => "robust",
+            SolverKind::Refined => "refined",
         }
     }
 }
@@ -70,8 +76,11 @@ pub struct Estimate {
     /// The solver that produced it.
     pub solver: SolverKind,
     /// RMS distance (mm) of the used segments' endpoints to the posed bin's top rectangle
-    /// (robust solver: its own residual over its inliers).
+    /// (robust solver: its own residual over its inliers; refined: RMS distance of the rim
+    /// points to the fitted top plane).
     pub residual_mm: f64,
+    /// A warning about the estimate (e.g. refinement could not improve its start).
+    pub note: Option<String>,
 }
 
 /// A loaded model, ready to run on scans.
@@ -186,8 +195,14 @@ pub fn detections_from_input(
     })
 }
 
-/// Solves the pose of a bin of `size` from detections.
-pub fn solve(dets: &Detections, size: &BinSize, solver: SolverKind) -> Result<Estimate> {
+/// Solves the pose of a bin of `size` from detections; the refined solver also reads the
+/// scan's points (`cloud`, the full-resolution scan the detections came from).
+pub fn solve(
+    dets: &Detections,
+    size: &BinSize,
+    solver: SolverKind,
+    cloud: &StructuredCloud,
+) -> Result<Estimate> {
     let segments = dets.segments();
     match solver {
         SolverKind::Paper => {
@@ -198,23 +213,87 @@ pub fn solve(dets: &Detections, size: &BinSize, solver: SolverKind) -> Result<Es
                 pose,
                 solver,
                 residual_mm,
+                note: None,
             })
         }
         SolverKind::Robust => {
-            let fit = robust_pose_from_segments(
-                &segments,
-                &dets.scores,
-                size.height_mm,
-                size.top_mm,
-                &RobustConfig::default(),
-            )?;
+            let fit = robust_fit(dets, size)?;
             Ok(Estimate {
                 pose: fit.pose,
                 solver,
                 residual_mm: fit.residual_mm,
+                note: None,
             })
         }
+        SolverKind::Refined => refine(dets, size, cloud),
     }
+}
+
+fn robust_fit(dets: &Detections, size: &BinSize) -> Result<binpose_geom::RobustFit> {
+    Ok(robust_pose_from_segments(
+        &dets.segments(),
+        &dets.scores,
+        size.height_mm,
+        size.top_mm,
+        &RobustConfig::default(),
+    )?)
+}
+
+/// Refines the robust and the paper's poses against the scan and keeps the better fit.
+fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<Estimate> {
+    let robust = robust_fit(dets, size);
+    let top = match (size.top_mm, &robust) {
+        (Some(t), _) => t,
+        (None, Ok(fit)) => fit.top_size_mm,
+        (None, Err(e)) => bail!("the bin's top size is unknown and could not be estimated: {e}"),
+    };
+    let bin = BinDimensions::new(top[0], top[1], size.height_mm)?;
+    let mut starts: Vec<Pose> = Vec::new();
+    if let Ok(fit) = &robust {
+        starts.push(fit.pose);
+    }
+    if let Ok(p) = pose_from_segments(&dets.segments(), &dets.scores, size.height_mm) {
+        starts.push(p);
+    }
+    if starts.is_empty() {
+        bail!(
+            "no starting pose: {}",
+            robust
+                .err()
+                .map_or("no segments".to_string(), |e| e.to_string())
+        );
+    }
+    let cfg = RefineConfig::default();
+    let mut best: Option<binpose_geom::refine::Refinement> = None;
+    let mut last_err = None;
+    for start in &starts {
+        match refine_pose(cloud.points(), start, &bin, &cfg) {
+            Ok(r) => {
+                if best.as_ref().is_none_or(|b| r.fit.score > b.fit.score) {
+                    best = Some(r);
+                }
+            }
+            Err(e) => last_err = Some(e),
+        }
+    }
+    let Some(r) = best else {
+        bail!(
+            "refinement found no rim near the start: {}",
+            last_err.map_or(String::new(), |e| e.to_string())
+        );
+    };
+    let note = (!r.improved).then(|| {
+        format!(
+            "refinement did not improve the start (fit score {:.3}); the start pose is returned",
+            r.fit.score
+        )
+    });
+    Ok(Estimate {
+        pose: r.pose,
+        solver: SolverKind::Refined,
+        residual_mm: r.fit.inlier_rms_mm,
+        note,
+    })
 }
 
 /// RMS distance (mm) of the segments' endpoints to the posed bin's top rectangle outline (or,

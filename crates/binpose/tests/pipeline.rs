@@ -81,10 +81,10 @@ fn untrained_bundle_runs_end_to_end() {
         height_mm: 200.0,
         top_mm: Some([600.0, 400.0]),
     };
-    for solver in [SolverKind::Paper, SolverKind::Robust] {
+    for solver in [SolverKind::Paper, SolverKind::Robust, SolverKind::Refined] {
         // An untrained network may give degenerate segments: either a pose or a typed error,
         // never a panic.
-        if let Ok(e) = solve(&dets, &size, solver) {
+        if let Ok(e) = solve(&dets, &size, solver, &cloud) {
             let r = e.pose.rotation.matrix();
             assert!((r.determinant() - 1.0).abs() < 1e-6);
         }

@@ -68,6 +68,8 @@ struct PredictionOut {
     segments: Vec<SegmentOut>,
     solver: &'static str,
     residual_mm: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    note: Option<String>,
     bin_height_mm: f64,
     bin_top_mm: Option<[f64; 2]>,
 }
@@ -196,8 +198,8 @@ fn predict_one(
     let dets = est
         .detect(&cloud)
         .with_context(|| format!("{}", scan.display()))?;
-    let estimate =
-        solve(&dets, size, args.solver).with_context(|| format!("{}: pose", scan.display()))?;
+    let estimate = solve(&dets, size, args.solver, &cloud)
+        .with_context(|| format!("{}: pose", scan.display()))?;
     let out = prediction(scan, &dets, &estimate, size);
     if let Some(path) = output_path(&args.json, batch_stem, "json") {
         write_atomic(
@@ -258,6 +260,7 @@ fn prediction(scan: &Path, dets: &Detections, e: &Estimate, size: &BinSize) -> P
             .collect(),
         solver: e.solver.name(),
         residual_mm: e.residual_mm,
+        note: e.note.clone(),
         bin_height_mm: size.height_mm,
         bin_top_mm: size.top_mm,
     }
@@ -284,4 +287,7 @@ fn print_prediction(p: &PredictionOut) {
         );
     }
     println!("solver {}  residual {:.2} mm", p.solver, p.residual_mm);
+    if let Some(note) = &p.note {
+        println!("note: {note}");
+    }
 }
