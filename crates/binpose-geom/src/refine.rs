@@ -209,8 +209,21 @@ fn is_valid(p: &[f32; 3]) -> bool {
 
 /// Every `stride`-th valid point, at most `max` (a stride chosen from the valid count).
 fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
+    let max = max.max(1);
+    // Stride from the total count (cheap); a second, exact pass only when missing points make
+    // the first one keep too few.
+    let stride = points.len().div_ceil(max).max(1);
+    let first: Vec<[f32; 3]> = points
+        .iter()
+        .step_by(stride)
+        .filter(|p| is_valid(p))
+        .copied()
+        .collect();
+    if stride == 1 || first.len() * 2 >= max {
+        return first;
+    }
     let valid = points.iter().filter(|p| is_valid(p)).count();
-    let stride = valid.div_ceil(max.max(1)).max(1);
+    let stride = valid.div_ceil(max).max(1);
     points
         .iter()
         .filter(|p| is_valid(p))
@@ -781,8 +794,13 @@ pub fn refine_pose(
 ) -> Result<Refinement, GeomError> {
     let geo = Geometry::new(bin)?;
     check_pose(initial)?;
-    let coarse = subsample(points, cfg.max_points);
+    // The coarse set is a stride over the fine one (one pass over a full-resolution scan).
     let fine = subsample(points, cfg.fine_max_points);
+    let coarse: Vec<[f32; 3]> = fine
+        .iter()
+        .step_by(fine.len().div_ceil(cfg.max_points.max(1)).max(1))
+        .copied()
+        .collect();
     if coarse.len() < cfg.min_points {
         return Err(GeomError::NoPlane {
             reason: format!(
