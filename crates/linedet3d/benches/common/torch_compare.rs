@@ -125,7 +125,14 @@ fn step(case: &mut Case) -> Vec<(&'static str, f64)> {
             let mut sq = 0f64;
             for v in &c.vars {
                 if let Some(g) = grads.get(v.as_tensor()) {
-                    sq += f64::from(g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+                    sq += f64::from(
+                        g.sqr()
+                            .unwrap()
+                            .sum_all()
+                            .unwrap()
+                            .to_scalar::<f32>()
+                            .unwrap(),
+                    );
                 }
             }
             let norm = sq.sqrt();
@@ -166,7 +173,11 @@ fn write_bundle(dir: &std::path::Path) {
         "normalization": {"mean_mm": [0.0, 0.0, 1000.0], "std_mm": [300.0, 250.0, 400.0]},
         "training": "random initialisation (timing only)",
     });
-    std::fs::write(dir.join("model.json"), serde_json::to_string_pretty(&card).unwrap()).unwrap();
+    std::fs::write(
+        dir.join("model.json"),
+        serde_json::to_string_pretty(&card).unwrap(),
+    )
+    .unwrap();
 }
 
 fn median(v: &mut [f64]) -> f64 {
