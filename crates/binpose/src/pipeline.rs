@@ -255,6 +255,18 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     if let Ok(p) = pose_from_segments(&dets.segments(), &dets.scores, size.height_mm) {
         starts.push(p);
     }
+    // The network's long/short side assignment is the commonest gross error of a weak
+    // detector: also start from each pose turned 90 degrees about the bin's z axis, and let
+    // the fit to the scan decide.
+    let quarter = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Vector3::z_axis(),
+        std::f64::consts::FRAC_PI_2,
+    );
+    let turned: Vec<Pose> = starts
+        .iter()
+        .map(|p| Pose::new(p.rotation * quarter, p.translation_mm))
+        .collect();
+    starts.extend(turned);
     if starts.is_empty() {
         bail!(
             "no starting pose: {}",
