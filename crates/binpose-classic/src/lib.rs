@@ -173,11 +173,13 @@ impl Plane {
     }
 }
 
-/// RANSAC plane with the most inliers; `accept` filters normals.
+/// RANSAC plane with the most inliers less twice the points up to `above_mm` above it (the
+/// rim is the top: a flange or a ledge below it loses); `accept` filters normals.
 fn ransac(
     points: &[Vector3<f64>],
     tol: f64,
     iterations: usize,
+    above_mm: f64,
     rng: &mut SplitMix,
     accept: impl Fn(&Vector3<f64>) -> bool,
 ) -> Option<(Plane, usize)> {
@@ -198,11 +200,17 @@ fn ransac(
         if !accept(&plane.n) {
             continue;
         }
-        let count = points
-            .iter()
-            .step_by(stride)
-            .filter(|p| plane.dist(p).abs() <= tol)
-            .count();
+        // Inliers less twice the points up to `above_mm` above the plane (0 turns it off).
+        let (mut inl, mut above) = (0usize, 0usize);
+        for p in points.iter().step_by(stride) {
+            let r = plane.dist(p);
+            if r.abs() <= tol {
+                inl += 1;
+            } else if r > tol && r < above_mm {
+                above += 1;
+            }
+        }
+        let count = inl.saturating_sub(2 * above);
         if best.as_ref().is_none_or(|b| count > b.1) {
             best = Some((plane, count));
         }
@@ -263,7 +271,9 @@ fn clusters(points: &[Vector2<f64>], cell: f64) -> Vec<Vec<usize>> {
     }
     let mut seen: HashMap<(i64, i64), bool> = HashMap::new();
     let mut out = Vec::new();
-    let keys: Vec<(i64, i64)> = grid.keys().copied().collect();
+    // Sorted: the result must not depend on the hash map's order.
+    let mut keys: Vec<(i64, i64)> = grid.keys().copied().collect();
+    keys.sort_unstable();
     for start in keys {
         if seen.contains_key(&start) {
             continue;
@@ -285,6 +295,7 @@ fn clusters(points: &[Vector2<f64>], cell: f64) -> Vec<Vec<usize>> {
                 }
             }
         }
+        members.sort_unstable();
         out.push(members);
     }
     out
@@ -396,6 +407,7 @@ pub fn classic_pose(
         &pts,
         cfg.support_tolerance_mm,
         cfg.ransac_iterations,
+        0.0,
         &mut rng,
         |n| -n.z > 70f64.to_radians().cos(),
     )
@@ -462,6 +474,7 @@ pub fn classic_pose(
                 &cpts,
                 cfg.rim_tolerance_mm,
                 cfg.ransac_iterations / 2,
+                2.0 * cfg.height_band_mm,
                 &mut rng,
                 |n| n.dot(&support.n) >= cos_tilt,
             ) else {

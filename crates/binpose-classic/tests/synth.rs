@@ -55,6 +55,7 @@ fn classic_then_refine_on_rendered_scans() {
         assert!(te < 8.0 && re < 15.0, "classic {te} cm {re} deg");
         let r = refine_pose(s.cloud.points(), &fit.pose, &bin, &RefineConfig::default()).unwrap();
         let (te_r, re_r) = errors(&gt, &r.pose);
+        eprintln!("{l:.1} x {w:.1}: classic {te:.3} cm {re:.3} deg -> refined {te_r:.3} cm {re_r:.3} deg, hyp {} score {:.3} start {:.3}", r.hypothesis, r.fit.score, r.start_fit.score);
         if te_r < 0.5 && re_r < 0.5 {
             good += 1;
         }

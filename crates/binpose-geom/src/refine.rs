@@ -74,6 +74,10 @@ pub struct RefineConfig {
     pub min_coverage: f64,
     /// ... or when its score is below this.
     pub min_score: f64,
+    /// A result turned more than this from the start (degrees; the 180 degree twin counts as
+    /// no turn) wins only when it scores above `1.5 x` the best near result (or the start) plus
+    /// 0.05.
+    pub far_turn_deg: f64,
     /// Offsets tried then: this shift (mm) along each bin axis and this yaw (degrees) each way.
     pub offset_mm: f64,
     /// Yaw and tilts of the offset hypotheses (degrees).
@@ -102,6 +106,7 @@ impl Default for RefineConfig {
             square_ratio: 0.15,
             min_coverage: 0.6,
             min_score: 0.5,
+            far_turn_deg: 30.0,
             offset_mm: 40.0,
             offset_yaw_deg: 12.0,
             min_points: 40,
@@ -818,6 +823,7 @@ pub fn refine_pose(
         hypotheses.push(Pose::new(initial.rotation * rz, initial.translation_mm));
     }
     let mut best: Option<(usize, Pose, FitQuality)> = None;
+    let mut results: Vec<(usize, Pose, FitQuality)> = Vec::new();
     let mut last_err = None;
     let mut try_one =
         |k: usize, h: &Pose, best: &mut Option<(usize, Pose, FitQuality)>| match run_hypothesis(
@@ -825,6 +831,7 @@ pub fn refine_pose(
         ) {
             Ok(pose) => {
                 let fit = score_geo(&fine, &pose, &geo, cfg);
+                results.push((k, pose, fit));
                 if best.as_ref().is_none_or(|b| fit.score > b.2.score) {
                     *best = Some((k, pose, fit));
                 }
@@ -854,6 +861,29 @@ pub fn refine_pose(
             next += 1;
         }
     }
+    // A result turned far from the start (more than `far_turn_deg`, the 180 degree twin
+    // counting as the same) must beat the start and the near results by a wide margin: on a
+    // nearly square bin with a weak score, the 90 degree alternative can edge ahead by noise.
+    let turn = |p: &Pose| {
+        let a = (initial.rotation.inverse() * p.rotation).angle();
+        let b = (initial.symmetric_twin().rotation.inverse() * p.rotation).angle();
+        a.min(b).to_degrees()
+    };
+    let pick = |far: bool| {
+        results
+            .iter()
+            .filter(|r| (turn(&r.1) > cfg.far_turn_deg) == far)
+            .max_by(|a, b| a.2.score.total_cmp(&b.2.score))
+            .copied()
+    };
+    let (near, far) = (pick(false), pick(true));
+    let near_score = near.map_or(0.0, |n| n.2.score).max(start_fit.score);
+    let best = match (near, far) {
+        (_, Some(f)) if f.2.score > 1.5 * near_score + 0.05 => Some(f),
+        (Some(n), _) => Some(n),
+        (None, Some(_)) => Some((0, *initial, start_fit)),
+        (None, None) => None,
+    };
     match best {
         Some((k, pose, fit)) if fit.score > start_fit.score => Ok(Refinement {
             pose,
