@@ -220,3 +220,72 @@ fn detect_raw_reproduces_pytorch_outputs_from_a_pth() {
     assert_one_line_error(&out, "tiny_zip.pth");
     assert!(!bad.exists());
 }
+
+#[test]
+fn predict_with_the_shipped_model_writes_json_png_and_ply() {
+    let dir = tempfile::tempdir().unwrap();
+    let scans = repo().join("fixtures/scans");
+    let list: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scans.join("scans.json")).unwrap()).unwrap();
+    let info = &list["scans"][0];
+    let scan = scans.join(info["scan"].as_str().unwrap());
+    let (json, png, ply) = (
+        dir.path().join("pose.json"),
+        dir.path().join("pose.png"),
+        dir.path().join("pose.ply"),
+    );
+    let h = info["bin_height_mm"].as_f64().unwrap().to_string();
+    let l = info["bin_top_mm"][0].as_f64().unwrap().to_string();
+    let w = info["bin_top_mm"][1].as_f64().unwrap().to_string();
+    let out = run(&[
+        "predict",
+        scan.to_str().unwrap(),
+        "--bin-height",
+        &h,
+        "--bin-top",
+        &l,
+        &w,
+        "--json",
+        json.to_str().unwrap(),
+        "--png",
+        png.to_str().unwrap(),
+        "--ply",
+        ply.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("quaternion_wxyz") && stdout.contains("solver refined"),
+        "{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in [
+        "transform",
+        "translation_mm",
+        "quaternion_wxyz",
+        "segments",
+        "solver",
+        "residual_mm",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key} in {v}");
+    }
+    let seg = &v["segments"][0];
+    assert!(seg["p1_mm"].is_array() && seg["p2_mm"].is_array() && seg["score"].is_number());
+    // The refined pose of this scan is within 2 cm of the ground truth.
+    let gt = &info["transform"];
+    let d: f64 = (0..3)
+        .map(|k| (v["translation_mm"][k].as_f64().unwrap() - gt[k][3].as_f64().unwrap()).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(d < 20.0, "translation off by {d} mm");
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    let ply_text = std::fs::read(&ply).unwrap();
+    assert!(ply_text.starts_with(b"ply") && ply_text.windows(12).any(|w| w == b"element edge"));
+    // Without a bin height the command refuses with one line.
+    assert_one_line_error(&run(&["predict", scan.to_str().unwrap()]), "bin-height");
+}

@@ -38,7 +38,7 @@ pub struct PredictArgs {
     #[arg(long, requires = "bin_model_id")]
     pub catalog: Option<PathBuf>,
     /// Pose solver.
-    #[arg(long, value_enum, default_value_t = SolverKind::Robust)]
+    #[arg(long, value_enum, default_value_t = SolverKind::Refined)]
     pub solver: SolverKind,
     /// Write the result as JSON (a folder in batch mode).
     #[arg(long)]
