@@ -96,6 +96,13 @@ fn main() -> Result<()> {
             out.as_ref().map(|r| r.fit.score).unwrap_or(0.0),
             dt * 1e3
         );
+        if std::env::var_os("REFINE_EVAL_BIN_FRAME").is_some() {
+            let d = gt.rotation.inverse() * (pose.translation_mm - gt.translation_mm);
+            eprintln!(
+                "scan {i}: translation error in the bin frame {:.2?} mm",
+                d.as_slice()
+            );
+        }
         te.push(e.e_te_cm);
         re.push(e.e_re_deg);
         te0.push(e0.e_te_cm);

@@ -78,6 +78,8 @@ pub struct RefineConfig {
     /// no turn) wins only when it scores above `1.5 x` the best near result (or the start) plus
     /// 0.05.
     pub far_turn_deg: f64,
+    /// Results whose translation moved more than this from the start are discarded (mm).
+    pub max_shift_mm: f64,
     /// Offsets tried then: this shift (mm) along each bin axis and this yaw (degrees) each way.
     pub offset_mm: f64,
     /// Yaw and tilts of the offset hypotheses (degrees).
@@ -107,6 +109,7 @@ impl Default for RefineConfig {
             min_coverage: 0.6,
             min_score: 0.5,
             far_turn_deg: 30.0,
+            max_shift_mm: 150.0,
             offset_mm: 40.0,
             offset_yaw_deg: 12.0,
             min_points: 40,
@@ -586,7 +589,13 @@ fn step(
         let b = (band * 0.5).max(2.0 * tol);
         (b, b)
     };
-    let near = band_points(points, pose, geo, band, below, above, cfg.ring_inner_mm);
+    let mut near = band_points(points, pose, geo, band, below, above, cfg.ring_inner_mm);
+    if !search {
+        // Once the rim is found, points outside the outline (a flange a few mm below the rim,
+        // the outer walls' tops) are left out of the plane fit.
+        let limit = 0.25 * band;
+        near.retain(|p| geo.outside(p) <= limit);
+    }
     if near.len() < cfg.min_points {
         return Err(GeomError::NoPlane {
             reason: format!(
@@ -830,6 +839,10 @@ pub fn refine_pose(
             &coarse, &fine, h, &geo, cfg,
         ) {
             Ok(pose) => {
+                // A refinement, not a search: a result far from the start is another object.
+                if (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm {
+                    return;
+                }
                 let fit = score_geo(&fine, &pose, &geo, cfg);
                 results.push((k, pose, fit));
                 if best.as_ref().is_none_or(|b| fit.score > b.2.score) {
