@@ -73,9 +73,23 @@ fn untrained_bundle_runs_end_to_end() {
         "sorted by score"
     );
     assert!(dets.scores.iter().all(|s| (0.0..=1.0).contains(s)));
-    // Outputs are mapped back to mm: an untrained net predicts near the normalisation mean.
-    for s in &dets.segments_mm {
-        assert!(s[2] > 0.0 && s[2] < 5000.0, "{s:?}");
+    // Outputs are the network's lines mapped back to mm (line * std + mean), best score first.
+    let (det, _) =
+        Detector::load(&cfg, 1, &dir.path().join("model.safetensors"), &Device::Cpu).unwrap();
+    let raw = det.infer(&x).unwrap();
+    let lines: Vec<Vec<f32>> = raw.pred_lines.squeeze(0).unwrap().to_vec2().unwrap();
+    let norm = est.card().normalization;
+    for l in &lines {
+        let want: Vec<f64> = (0..6)
+            .map(|k| l[k] as f64 * norm.std_mm[k % 3] + norm.mean_mm[k % 3])
+            .collect();
+        assert!(
+            dets.segments_mm
+                .iter()
+                .any(|s| s.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-3)),
+            "{want:?} not among {:?}",
+            dets.segments_mm
+        );
     }
     let size = BinSize {
         height_mm: 200.0,
