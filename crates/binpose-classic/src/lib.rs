@@ -22,6 +22,7 @@
 
 use std::collections::{HashMap, VecDeque};
 
+use binpose_geom::refine::SplitMix;
 use binpose_geom::{BinDimensions, Pose};
 use nalgebra::{Matrix3, Rotation3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -128,22 +129,6 @@ pub struct ClassicFit {
     pub inliers: usize,
     /// Size `[long, short]` of the rim's minimum-area rectangle (mm).
     pub rectangle_mm: [f64; 2],
-}
-
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
 }
 
 /// A plane `n . p = d` with unit `n` pointing toward the camera (`n.z < 0`).

@@ -240,11 +240,14 @@ fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
         .collect()
 }
 
-/// Small deterministic generator for RANSAC (splitmix64).
-struct SplitMix(u64);
+/// Small deterministic generator for RANSAC (splitmix64); the state is the seed. Shared with
+/// the classical baseline so both draw the same way.
+#[derive(Debug, Clone)]
+pub struct SplitMix(pub u64);
 
 impl SplitMix {
-    fn next(&mut self) -> u64 {
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -252,8 +255,9 @@ impl SplitMix {
         z ^ (z >> 31)
     }
 
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
+    /// A value in `0..n` (0 when `n` is 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n.max(1) as u64) as usize
     }
 }
 
