@@ -371,3 +371,96 @@ fn max_pool_ties_go_to_the_first_maximum() {
     // Windows start at (-1,-1), (-1,1), (1,-1), (1,1): first valid elements 0, 1, 3, 4.
     assert_eq!(g, vec![1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
 }
+
+/// Output and every gradient of a fused convolution (scale, shift, residual, ReLU) run inside
+/// a rayon pool of `threads` threads; `train` tracks the weight (the im2col matrices are kept
+/// for backward), otherwise only `x` and the residual are tracked.
+fn fused_run_in_pool(
+    threads: usize,
+    x: &Tensor,
+    wt: &Tensor,
+    (s, p): (usize, usize),
+    train: bool,
+) -> Vec<Vec<f32>> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let c_out = wt.dim(0).unwrap();
+        let epi = ConvEpilogue {
+            scale: Some((0..c_out).map(|c| 0.5 + 0.25 * c as f32).collect()),
+            shift: Some((0..c_out).map(|c| 0.1 * c as f32 - 0.2).collect()),
+            relu: true,
+        };
+        let xv = Var::from_tensor(x).unwrap();
+        let wv = Var::from_tensor(wt).unwrap();
+        let w_in = if train {
+            wv.as_tensor().clone()
+        } else {
+            wv.as_tensor().detach()
+        };
+        let shape = conv2d(x, wt, None, s, p).unwrap().dims().to_vec();
+        let rv = Var::from_tensor(&tensor(&shape, 2.7)).unwrap();
+        let y = conv2d_fused(xv.as_tensor(), &w_in, Some(rv.as_tensor()), s, p, &epi).unwrap();
+        let r = tensor(&shape, 0.4);
+        let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut out = vec![
+            flat(&y),
+            flat(grads.get(xv.as_tensor()).unwrap()),
+            flat(grads.get(rv.as_tensor()).unwrap()),
+        ];
+        if train {
+            out.push(flat(grads.get(wv.as_tensor()).unwrap()));
+        } else {
+            assert!(grads.get(wv.as_tensor()).is_none());
+        }
+        out
+    })
+}
+
+#[test]
+fn thread_split_matches_one_thread() {
+    // (batch, Cin, H, W, Cout, k, stride, pad): batches below, equal to and above the thread
+    // counts, odd sizes, stride 2, 1x1 (direct product) and images large enough to be cut into
+    // several row bands per image.
+    let cases = [
+        (1, 3, 9, 7, 4, 3, 1, 1),
+        (1, 8, 70, 61, 5, 3, 1, 1),
+        (3, 8, 41, 67, 6, 3, 2, 1),
+        (1, 6, 13, 11, 7, 1, 1, 0),
+        (5, 4, 9, 10, 3, 1, 2, 0),
+        (2, 3, 17, 15, 4, 7, 2, 3),
+    ];
+    for (b, ci, h, w, co, k, s, p) in cases {
+        let x = tensor(&[b, ci, h, w], 0.3);
+        let wt = tensor(&[co, ci, k, k], 1.1);
+        let close = |a: &[Vec<f32>], m: &[Vec<f32>], what: &str| {
+            for (i, (a, m)) in a.iter().zip(m).enumerate() {
+                assert_eq!(a.len(), m.len());
+                let scale = a.iter().fold(1.0f32, |acc, v| acc.max(v.abs()));
+                let diff = a
+                    .iter()
+                    .zip(m)
+                    .fold(0.0f32, |acc, (u, v)| acc.max((u - v).abs()));
+                assert!(
+                    diff <= 1e-5 * scale,
+                    "case {:?} {what} output {i}: diff {diff} (scale {scale})",
+                    (b, ci, h, w, co, k, s, p)
+                );
+            }
+        };
+        // Whole-image products (weight trained) against row bands (weight frozen).
+        let one_train = fused_run_in_pool(1, &x, &wt, (s, p), true);
+        let one_frozen = fused_run_in_pool(1, &x, &wt, (s, p), false);
+        close(&one_train[..3], &one_frozen, "bands vs whole images");
+        for train in [true, false] {
+            let one = if train { &one_train } else { &one_frozen };
+            for threads in [2, 3] {
+                let many = fused_run_in_pool(threads, &x, &wt, (s, p), train);
+                close(one, &many, &format!("train {train}, {threads} threads"));
+            }
+        }
+    }
+}

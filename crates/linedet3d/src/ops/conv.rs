@@ -18,6 +18,8 @@ use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor,
 };
 
+use rayon::prelude::*;
+
 use super::matmul::{gemm_threads, sgemm, Elem, MatRef};
 
 /// Shape bookkeeping of one convolution (dilation 1, one group).
@@ -119,8 +121,18 @@ impl ConvGeom {
 
 /// Writes the im2col matrix `[Cin*kh*kw, Ho*Wo]` of one image `x: [Cin, H, W]` into `col`.
 pub(crate) fn im2col<T: Elem>(g: &ConvGeom, x: &[T], col: &mut [T]) {
+    im2col_rows(g, x, 0, g.h_out, col);
+}
+
+/// Writes the columns of output rows `oy0..oy1` of the im2col matrix of one image
+/// `x: [Cin, H, W]` into `col` (`[Cin*kh*kw, (oy1 - oy0) * Wo]`).
+pub(crate) fn im2col_rows<T: Elem>(g: &ConvGeom, x: &[T], oy0: usize, oy1: usize, col: &mut [T]) {
     let zero = T::from_f64(0.0);
-    let (n, wo, hw) = (g.n(), g.w_out, g.h * g.w);
+    let (wo, hw) = (g.w_out, g.h * g.w);
+    let n = (oy1 - oy0) * wo;
+    if n == 0 {
+        return;
+    }
     let mut rows = col.chunks_exact_mut(n);
     for plane in x.chunks_exact(hw).take(g.c_in) {
         for ki in 0..g.kh {
@@ -128,7 +140,7 @@ pub(crate) fn im2col<T: Elem>(g: &ConvGeom, x: &[T], col: &mut [T]) {
                 let Some(dst) = rows.next() else { return };
                 let (lo, hi) = g.valid_cols(kj);
                 let ix0 = (lo * g.stride + kj).saturating_sub(g.pad);
-                for (oy, drow) in dst.chunks_exact_mut(wo).enumerate() {
+                for (oy, drow) in (oy0..oy1).zip(dst.chunks_exact_mut(wo)) {
                     match g.input_row(oy, ki) {
                         None => drow.fill(zero),
                         Some(iy) => {
@@ -253,6 +265,200 @@ fn check_len(v: &Option<Vec<f32>>, c_out: usize, what: &str) -> Result<()> {
     }
 }
 
+/// Floats of im2col band a forward task aims at (the band and the kernel's packed blocks stay
+/// in the per-core cache).
+const BAND_FLOATS: usize = 1 << 17;
+
+/// Output rows per forward task of an image that is not kept for backward: bands of about
+/// [`BAND_FLOATS`] im2col elements, and at least `threads` tasks in all when the image is
+/// large enough.
+fn rows_per_task(g: &ConvGeom, threads: usize) -> usize {
+    let per_row = g.k() * g.w_out;
+    let mut rows = if g.is_pointwise() {
+        g.h_out
+    } else {
+        (BAND_FLOATS / per_row.max(1)).clamp(1, g.h_out.max(1))
+    };
+    if threads > 1 && g.batch * g.h_out.div_ceil(rows.max(1)) < threads {
+        rows = g.h_out.div_ceil(threads.div_ceil(g.batch.max(1))).max(1);
+    }
+    rows
+}
+
+/// A mutable buffer that several tasks write disjoint parts of.
+struct SharedMut<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _buf: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: the buffer is only reached through `slice`, whose callers guarantee that no two
+// live slices overlap; `T: Send` values may then be written from any thread.
+#[allow(unsafe_code)]
+unsafe impl<T: Send> Send for SharedMut<'_, T> {}
+#[allow(unsafe_code)]
+unsafe impl<T: Send> Sync for SharedMut<'_, T> {}
+
+impl<'a, T> SharedMut<'a, T> {
+    fn new(buf: &'a mut [T]) -> Self {
+        Self {
+            ptr: buf.as_mut_ptr(),
+            len: buf.len(),
+            _buf: std::marker::PhantomData,
+        }
+    }
+
+    /// Elements `start..start + len` (bounds-checked).
+    ///
+    /// # Safety
+    /// No other slice of the same elements may be alive at the same time.
+    #[allow(unsafe_code, clippy::mut_from_ref)]
+    unsafe fn slice(&self, start: usize, len: usize) -> Result<&'a mut [T]> {
+        if start.checked_add(len).is_none_or(|end| end > self.len) {
+            bail!(
+                "conv2d: slice {start}+{len} outside a buffer of {}",
+                self.len
+            );
+        }
+        // SAFETY: in bounds (checked above); exclusivity is the caller's promise.
+        Ok(unsafe { std::slice::from_raw_parts_mut(self.ptr.add(start), len) })
+    }
+}
+
+/// The epilogue's per-channel constants in the element type, and the residual input.
+struct EpiConsts<'a, T> {
+    /// `None`: nothing to do (no scale, shift, bias, residual or ReLU).
+    affine: Option<(Vec<T>, Vec<T>)>,
+    residual: Option<&'a [T]>,
+    relu: bool,
+}
+
+impl<'a, T: Elem> EpiConsts<'a, T> {
+    fn new(op: &ConvOp, g: &ConvGeom, extra: Option<&'a [T]>) -> Self {
+        let zero = T::from_f64(0.0);
+        let bias = match op.extra {
+            Some(Extra::Bias) => extra,
+            _ => None,
+        };
+        let residual = match op.extra {
+            Some(Extra::Residual) => extra,
+            _ => None,
+        };
+        let trivial = op.epi.scale.is_none()
+            && op.epi.shift.is_none()
+            && bias.is_none()
+            && residual.is_none()
+            && !op.epi.relu;
+        let get = |v: &Option<Vec<f32>>, c: usize, default: f64| {
+            v.as_ref()
+                .and_then(|s| s.get(c))
+                .map_or(default, |v| *v as f64)
+        };
+        let affine = (!trivial).then(|| {
+            let scale = (0..g.c_out)
+                .map(|c| T::from_f64(get(&op.epi.scale, c, 1.0)))
+                .collect();
+            let shift = (0..g.c_out)
+                .map(|c| {
+                    T::from_f64(get(&op.epi.shift, c, 0.0))
+                        + bias.and_then(|b| b.get(c)).copied().unwrap_or(zero)
+                })
+                .collect();
+            (scale, shift)
+        });
+        Self {
+            affine,
+            residual,
+            relu: op.epi.relu,
+        }
+    }
+
+    /// `row = act(row * scale[c] + shift[c] + r)` for one channel's (part of a) row.
+    fn apply(&self, c: usize, row: &mut [T], r: Option<&[T]>) {
+        let Some((scale, shift)) = &self.affine else {
+            return;
+        };
+        let zero = T::from_f64(0.0);
+        let (s, t) = (
+            scale.get(c).copied().unwrap_or(zero),
+            shift.get(c).copied().unwrap_or(zero),
+        );
+        match r {
+            Some(r) => {
+                for (v, r) in row.iter_mut().zip(r) {
+                    *v = *v * s + t + *r;
+                }
+            }
+            None => {
+                for v in row.iter_mut() {
+                    *v = *v * s + t;
+                }
+            }
+        }
+        if self.relu {
+            for v in row.iter_mut() {
+                if *v < zero {
+                    *v = zero;
+                }
+            }
+        }
+    }
+}
+
+/// Residual elements `c0..c0 + len` of channel `c` of image `b`, if there is a residual.
+fn extra_row<'a, T: Elem>(
+    epi: &EpiConsts<'a, T>,
+    b: usize,
+    c: usize,
+    c0: usize,
+    len: usize,
+    g: &ConvGeom,
+) -> Option<&'a [T]> {
+    let start = b * g.y_len() + c * g.n() + c0;
+    epi.residual.and_then(|r| r.get(start..start + len))
+}
+
+/// Which gradients the backward pass computes.
+#[derive(Clone, Copy)]
+struct Needs {
+    x: bool,
+    w: bool,
+    residual: bool,
+    bias: bool,
+}
+
+/// Read-only inputs of the backward pass shared by its tasks.
+struct BwdData<'a, T> {
+    g: &'a ConvGeom,
+    xs: &'a [T],
+    ws: &'a [T],
+    gr: &'a [T],
+    ys: &'a [T],
+    cached: Option<&'a [T]>,
+    need: Needs,
+    gemm_thr: usize,
+}
+
+/// `n` disjoint mutable parts of `chunk` elements of `v` (the last may be shorter), or `n`
+/// `None`s.
+fn split_parts<T>(v: Option<&mut [T]>, chunk: usize, n: usize) -> Vec<Option<&mut [T]>> {
+    let mut parts: Vec<Option<&mut [T]>> = match v {
+        Some(v) => v.chunks_mut(chunk.max(1)).map(Some).collect(),
+        None => Vec::new(),
+    };
+    parts.resize_with(n, || None);
+    parts
+}
+
+/// `acc += part` element-wise (or `acc = part` when empty).
+fn sum_into<T: Elem>(acc: &mut Option<Vec<T>>, part: Option<Vec<T>>) {
+    match (acc.as_mut(), part) {
+        (Some(a), Some(p)) => a.iter_mut().zip(&p).for_each(|(a, p)| *a += *p),
+        (None, Some(p)) => *acc = Some(p),
+        _ => {}
+    }
+}
+
 impl ConvOp {
     fn geom(&self, x: &Layout, w: &Layout) -> Result<ConvGeom> {
         ConvGeom::new(x.dims(), w.dims(), self.stride, self.pad)
@@ -268,93 +474,102 @@ impl ConvOp {
         let (k, n) = (g.k(), g.n());
         let zero = T::from_f64(0.0);
         let mut y = vec![zero; g.batch * g.y_len()];
+        let epi = EpiConsts::new(self, g, extra);
         let threads = gemm_threads();
         let wm = MatRef::row_major(w, g.c_out, k);
-        if g.is_pointwise() {
-            for (xb, yb) in x.chunks_exact(g.x_len()).zip(y.chunks_exact_mut(g.y_len())) {
-                sgemm(yb, false, wm, MatRef::row_major(xb, k, n), threads)?;
-            }
-        } else if self.keep_col {
-            let mut col = vec![zero; g.batch * k * n];
-            for ((xb, yb), cb) in x
-                .chunks_exact(g.x_len())
-                .zip(y.chunks_exact_mut(g.y_len()))
-                .zip(col.chunks_exact_mut(k * n))
-            {
-                im2col(g, xb, cb);
-                sgemm(yb, false, wm, MatRef::row_major(cb, k, n), threads)?;
-            }
-            if let Ok(mut slot) = self.col.lock() {
-                *slot = Some(Arc::new(T::to_cpu_storage_owned(col)));
-            }
+        let keep_col = self.keep_col && !g.is_pointwise();
+        // Work items: (image, first output row, end output row). Images run in parallel; an
+        // image is also split into row bands, so that its im2col band stays in cache and a
+        // batch smaller than the thread count still uses every thread.
+        let rows_per_task = if keep_col {
+            g.h_out
         } else {
-            T::with_scratch(0, k * n, |col| -> Result<()> {
-                for (xb, yb) in x.chunks_exact(g.x_len()).zip(y.chunks_exact_mut(g.y_len())) {
-                    im2col(g, xb, col);
-                    sgemm(yb, false, wm, MatRef::row_major(col, k, n), threads)?;
+            rows_per_task(g, threads)
+        };
+        let tasks: Vec<(usize, usize, usize)> = (0..g.batch)
+            .flat_map(|b| {
+                (0..g.h_out)
+                    .step_by(rows_per_task.max(1))
+                    .map(move |r0| (b, r0, (r0 + rows_per_task).min(g.h_out)))
+            })
+            .collect();
+        // Thread split: across tasks when there are enough, else inside the product.
+        let (parallel, gemm_thr) = if threads > 1 && tasks.len() >= threads {
+            (true, 1)
+        } else {
+            (false, threads)
+        };
+        let mut col = keep_col.then(|| vec![zero; g.batch * k * n]);
+        let ys = SharedMut::new(&mut y);
+        let cols = col.as_deref_mut().map(SharedMut::new);
+        let run = |&(b, r0, r1): &(usize, usize, usize)| -> Result<()> {
+            let xb = x
+                .get(b * g.x_len()..(b + 1) * g.x_len())
+                .ok_or_else(|| candle_core::Error::Msg("conv2d: input too short".into()))?;
+            let (c0, nc) = (r0 * g.w_out, (r1 - r0) * g.w_out);
+            if nc == n {
+                // Whole image: the product goes straight into the output.
+                // SAFETY: each task owns image b's output; tasks are distinct images here.
+                #[allow(unsafe_code)]
+                let yb = unsafe { ys.slice(b * g.y_len(), g.y_len()) }?;
+                if g.is_pointwise() {
+                    sgemm(yb, false, wm, MatRef::row_major(xb, k, n), gemm_thr)?;
+                } else if let Some(cols) = &cols {
+                    // SAFETY: image b's im2col matrix is written by this task only.
+                    #[allow(unsafe_code)]
+                    let cb = unsafe { cols.slice(b * k * n, k * n) }?;
+                    im2col(g, xb, cb);
+                    sgemm(yb, false, wm, MatRef::row_major(cb, k, n), gemm_thr)?;
+                } else {
+                    T::with_scratch(0, k * n, |cb| {
+                        im2col(g, xb, cb);
+                        sgemm(yb, false, wm, MatRef::row_major(cb, k, n), gemm_thr)
+                    })?;
+                }
+                for (c, row) in yb.chunks_exact_mut(n).enumerate() {
+                    let r = extra_row(&epi, b, c, 0, n, g);
+                    epi.apply(c, row, r);
+                }
+                return Ok(());
+            }
+            // A band of output rows: product into a scratch block, then epilogue and copy.
+            T::with_scratch(1, g.c_out * nc, |acc| -> Result<()> {
+                if g.is_pointwise() {
+                    let band = MatRef {
+                        data: xb.get(c0..).unwrap_or(&[]),
+                        rows: k,
+                        cols: nc,
+                        row_stride: n,
+                        col_stride: 1,
+                    };
+                    sgemm(acc, false, wm, band, gemm_thr)?;
+                } else {
+                    T::with_scratch(0, k * nc, |cb| {
+                        im2col_rows(g, xb, r0, r1, cb);
+                        sgemm(acc, false, wm, MatRef::row_major(cb, k, nc), gemm_thr)
+                    })?;
+                }
+                for (c, src) in acc.chunks_exact(nc).enumerate() {
+                    // SAFETY: rows c0..c0+nc of channel c of image b belong to this task only
+                    // (tasks of one image cover disjoint row bands).
+                    #[allow(unsafe_code)]
+                    let dst = unsafe { ys.slice(b * g.y_len() + c * n + c0, nc) }?;
+                    dst.copy_from_slice(src);
+                    let r = extra_row(&epi, b, c, c0, nc, g);
+                    epi.apply(c, dst, r);
                 }
                 Ok(())
-            })?;
+            })
+        };
+        if parallel {
+            tasks.par_iter().try_for_each(run)?;
+        } else {
+            tasks.iter().try_for_each(run)?;
         }
-        self.epilogue(g, &mut y, extra);
+        if let (Some(col), Ok(mut slot)) = (col, self.col.lock()) {
+            *slot = Some(Arc::new(T::to_cpu_storage_owned(col)));
+        }
         Ok(y)
-    }
-
-    fn epilogue<T: Elem>(&self, g: &ConvGeom, y: &mut [T], extra: Option<&[T]>) {
-        let n = g.n();
-        let bias = match self.extra {
-            Some(Extra::Bias) => extra,
-            _ => None,
-        };
-        let residual = match self.extra {
-            Some(Extra::Residual) => extra,
-            _ => None,
-        };
-        let trivial = self.epi.scale.is_none()
-            && self.epi.shift.is_none()
-            && bias.is_none()
-            && residual.is_none()
-            && !self.epi.relu;
-        if trivial {
-            return;
-        }
-        let zero = T::from_f64(0.0);
-        for (i, plane) in y.chunks_exact_mut(n).enumerate() {
-            let c = i % g.c_out;
-            let scale = self
-                .epi
-                .scale
-                .as_ref()
-                .and_then(|s| s.get(c))
-                .map_or(1.0, |v| *v as f64);
-            let shift = self
-                .epi
-                .shift
-                .as_ref()
-                .and_then(|s| s.get(c))
-                .map_or(0.0, |v| *v as f64);
-            let scale = T::from_f64(scale);
-            let shift = T::from_f64(shift) + bias.and_then(|b| b.get(c)).copied().unwrap_or(zero);
-            match residual.and_then(|r| r.get(i * n..(i + 1) * n)) {
-                Some(r) => {
-                    for (v, r) in plane.iter_mut().zip(r) {
-                        *v = *v * scale + shift + *r;
-                    }
-                }
-                None => {
-                    for v in plane.iter_mut() {
-                        *v = *v * scale + shift;
-                    }
-                }
-            }
-            if self.epi.relu {
-                for v in plane.iter_mut() {
-                    if *v < zero {
-                        *v = zero;
-                    }
-                }
-            }
-        }
     }
 
     /// Gradients for `(x, weight, extra)`, each computed only when that input is tracked.
@@ -381,60 +596,16 @@ impl ConvOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (need_x, need_w) = (x.track_op(), w.track_op());
-        let need_extra = e.is_some_and(|e| e.track_op());
+        let need = Needs {
+            x: x.track_op(),
+            w: w.track_op(),
+            residual: e.is_some_and(|e| e.track_op()) && self.extra == Some(Extra::Residual),
+            bias: e.is_some_and(|e| e.track_op()) && self.extra == Some(Extra::Bias),
+        };
         let g = ConvGeom::new(x.dims(), w.dims(), self.stride, self.pad)?;
-        let (k, n) = (g.k(), g.n());
         let zero = T::from_f64(0.0);
         let what = "conv2d backward";
-        // g_pre = dL/d(pre-activation); gacc = g_pre * scale = dL/d(W @ col).
-        let g_pre: Vec<T> = with_slice::<T, _>(grad, what, |gr| {
-            if !self.epi.relu {
-                return Ok(gr.to_vec());
-            }
-            with_slice::<T, _>(res, what, |y| {
-                Ok(gr
-                    .iter()
-                    .zip(y)
-                    .map(|(d, y)| if *y > zero { *d } else { zero })
-                    .collect())
-            })
-        })?;
-        let extra_grad = match (need_extra, self.extra) {
-            (true, Some(Extra::Residual)) => Some(Tensor::from_vec(
-                g_pre.clone(),
-                g.out_shape(),
-                &Device::Cpu,
-            )?),
-            (true, Some(Extra::Bias)) => {
-                let mut db = vec![zero; g.c_out];
-                for (i, plane) in g_pre.chunks_exact(n).enumerate() {
-                    let mut s = zero;
-                    for v in plane {
-                        s += *v;
-                    }
-                    db[i % g.c_out] += s;
-                }
-                Some(Tensor::from_vec(db, g.c_out, &Device::Cpu)?)
-            }
-            _ => None,
-        };
-        if !need_x && !need_w {
-            return Ok((None, None, extra_grad));
-        }
-        let gacc = match &self.epi.scale {
-            Some(scale) => {
-                let mut v = g_pre;
-                for (i, plane) in v.chunks_exact_mut(n).enumerate() {
-                    let s = T::from_f64(scale.get(i % g.c_out).map_or(1.0, |s| *s as f64));
-                    plane.iter_mut().for_each(|e| *e *= s);
-                }
-                v
-            }
-            None => g_pre,
-        };
-        let threads = gemm_threads();
-        let cached = if need_w && !g.is_pointwise() {
+        let cached = if need.w && !g.is_pointwise() {
             self.col.lock().ok().and_then(|c| c.clone())
         } else {
             None
@@ -443,46 +614,72 @@ impl ConvOp {
             Some(c) => Some(c.as_slice::<T>()?),
             None => None,
         };
-        let (dx, dw) = with_slice::<T, _>(x, what, |xs| {
+        let threads = gemm_threads();
+        // Batch split: contiguous groups of images, one per thread, each with its own partial
+        // weight gradient; partials are summed in group order (deterministic for a given
+        // thread count).
+        let groups = if threads > 1 && g.batch > 1 {
+            threads.min(g.batch)
+        } else {
+            1
+        };
+        let per_group = g.batch.div_ceil(groups);
+        let gemm_thr = if groups > 1 { 1 } else { threads };
+        let mut dx = need.x.then(|| vec![zero; g.batch * g.x_len()]);
+        let mut dres = need.residual.then(|| vec![zero; g.batch * g.y_len()]);
+        let n_groups = g.batch.div_ceil(per_group);
+        let dx_parts = split_parts(dx.as_deref_mut(), per_group * g.x_len(), n_groups);
+        let dres_parts = split_parts(dres.as_deref_mut(), per_group * g.y_len(), n_groups);
+        let partials = with_slice::<T, _>(x, what, |xs| {
             with_slice::<T, _>(w, what, |ws| {
-                let mut dw = need_w.then(|| vec![zero; g.c_out * k]);
-                let mut dx = need_x.then(|| vec![zero; g.batch * g.x_len()]);
-                T::with_scratch(0, k * n, |scratch| {
-                    T::with_scratch(1, k * n, |dcol| -> Result<()> {
-                        for b in 0..g.batch {
-                            let gb = &gacc[b * g.y_len()..(b + 1) * g.y_len()];
-                            let xb = &xs[b * g.x_len()..(b + 1) * g.x_len()];
-                            let gm = MatRef::row_major(gb, g.c_out, n);
-                            if let Some(dw) = dw.as_mut() {
-                                let col: &[T] = if g.is_pointwise() {
-                                    xb
-                                } else if let Some(c) =
-                                    cached.and_then(|c| c.get(b * k * n..(b + 1) * k * n))
-                                {
-                                    c
-                                } else {
-                                    im2col(&g, xb, scratch);
-                                    scratch
-                                };
-                                sgemm(dw, b > 0, gm, MatRef::transposed(col, n, k), threads)?;
-                            }
-                            if let Some(dx) = dx.as_mut() {
-                                let dxb = &mut dx[b * g.x_len()..(b + 1) * g.x_len()];
-                                let wt = MatRef::transposed(ws, k, g.c_out);
-                                if g.is_pointwise() {
-                                    sgemm(dxb, false, wt, gm, threads)?;
-                                } else {
-                                    sgemm(dcol, false, wt, gm, threads)?;
-                                    col2im_add(&g, dcol, dxb);
-                                }
-                            }
+                with_slice::<T, _>(grad, what, |gr| {
+                    with_slice::<T, _>(res, what, |ys| {
+                        let data = BwdData {
+                            g: &g,
+                            xs,
+                            ws,
+                            gr,
+                            ys,
+                            cached,
+                            need,
+                            gemm_thr,
+                        };
+                        let jobs: Vec<_> = dx_parts
+                            .into_iter()
+                            .zip(dres_parts)
+                            .enumerate()
+                            .map(|(i, (dxp, drp))| {
+                                (i * per_group, ((i + 1) * per_group).min(g.batch), dxp, drp)
+                            })
+                            .collect();
+                        if jobs.len() > 1 {
+                            jobs.into_par_iter()
+                                .map(|(b0, b1, dxp, drp)| {
+                                    self.backward_group(&data, b0, b1, dxp, drp)
+                                })
+                                .collect::<Result<Vec<_>>>()
+                        } else {
+                            jobs.into_iter()
+                                .map(|(b0, b1, dxp, drp)| {
+                                    self.backward_group(&data, b0, b1, dxp, drp)
+                                })
+                                .collect::<Result<Vec<_>>>()
                         }
-                        Ok(())
                     })
-                })?;
-                Ok((dx, dw))
+                })
             })
         })?;
+        let mut dw: Option<Vec<T>> = None;
+        let mut db: Option<Vec<T>> = None;
+        for (pw, pb) in partials {
+            sum_into(&mut dw, pw);
+            sum_into(&mut db, pb);
+        }
+        let extra_grad = match (dres, db) {
+            (Some(r), _) => Some(Tensor::from_vec(r, g.out_shape(), &Device::Cpu)?),
+            (None, Some(b)) => Some(Tensor::from_vec(b, g.c_out, &Device::Cpu)?),
+            _ => None,
+        };
         let dx = dx
             .map(|v| Tensor::from_vec(v, x.shape(), &Device::Cpu))
             .transpose()?;
@@ -490,6 +687,103 @@ impl ConvOp {
             .map(|v| Tensor::from_vec(v, w.shape(), &Device::Cpu))
             .transpose()?;
         Ok((dx, dw, extra_grad))
+    }
+
+    /// Backward pass of images `b0..b1`: writes their input gradient into `dx` (images
+    /// `b0..b1` of it) and the residual gradient into `dres`; returns the partial weight and
+    /// bias gradients of these images.
+    #[allow(clippy::type_complexity)]
+    fn backward_group<T: Elem>(
+        &self,
+        d: &BwdData<'_, T>,
+        b0: usize,
+        b1: usize,
+        mut dx: Option<&mut [T]>,
+        mut dres: Option<&mut [T]>,
+    ) -> Result<(Option<Vec<T>>, Option<Vec<T>>)> {
+        let g = d.g;
+        let (k, n, yl, xl) = (g.k(), g.n(), g.y_len(), g.x_len());
+        let zero = T::from_f64(0.0);
+        let short = || candle_core::Error::Msg("conv2d backward: tensor too short".into());
+        let mut dw = d.need.w.then(|| vec![zero; g.c_out * k]);
+        let mut db = d.need.bias.then(|| vec![zero; g.c_out]);
+        let scale: Option<Vec<T>> = self.epi.scale.as_ref().map(|s| {
+            (0..g.c_out)
+                .map(|c| T::from_f64(s.get(c).map_or(1.0, |v| *v as f64)))
+                .collect()
+        });
+        T::with_scratch(2, yl, |gacc| -> Result<()> {
+            for b in b0..b1 {
+                let gr = d.gr.get(b * yl..(b + 1) * yl).ok_or_else(short)?;
+                // g_pre = dL/d(pre-activation)
+                if self.epi.relu {
+                    let y = d.ys.get(b * yl..(b + 1) * yl).ok_or_else(short)?;
+                    for ((o, dy), y) in gacc.iter_mut().zip(gr).zip(y) {
+                        *o = if *y > zero { *dy } else { zero };
+                    }
+                } else {
+                    gacc.copy_from_slice(gr);
+                }
+                if let Some(dr) = dres.as_deref_mut() {
+                    let off = (b - b0) * yl;
+                    dr.get_mut(off..off + yl)
+                        .ok_or_else(short)?
+                        .copy_from_slice(gacc);
+                }
+                if let Some(db) = db.as_mut() {
+                    for (c, plane) in gacc.chunks_exact(n).enumerate() {
+                        let mut s = zero;
+                        for v in plane {
+                            s += *v;
+                        }
+                        if let Some(e) = db.get_mut(c) {
+                            *e += s;
+                        }
+                    }
+                }
+                if !d.need.x && !d.need.w {
+                    continue;
+                }
+                // gacc = g_pre * scale = dL/d(W @ col)
+                if let Some(scale) = &scale {
+                    for (plane, s) in gacc.chunks_exact_mut(n).zip(scale) {
+                        plane.iter_mut().for_each(|e| *e *= *s);
+                    }
+                }
+                let gm = MatRef::row_major(&*gacc, g.c_out, n);
+                let xb = d.xs.get(b * xl..(b + 1) * xl).ok_or_else(short)?;
+                if let Some(dw) = dw.as_mut() {
+                    let acc = b > b0;
+                    if g.is_pointwise() {
+                        sgemm(dw, acc, gm, MatRef::transposed(xb, n, k), d.gemm_thr)?;
+                    } else if let Some(c) = d.cached.and_then(|c| c.get(b * k * n..(b + 1) * k * n))
+                    {
+                        sgemm(dw, acc, gm, MatRef::transposed(c, n, k), d.gemm_thr)?;
+                    } else {
+                        T::with_scratch(0, k * n, |col| {
+                            im2col(g, xb, col);
+                            sgemm(dw, acc, gm, MatRef::transposed(col, n, k), d.gemm_thr)
+                        })?;
+                    }
+                }
+                if let Some(dx) = dx.as_deref_mut() {
+                    let off = (b - b0) * xl;
+                    let dxb = dx.get_mut(off..off + xl).ok_or_else(short)?;
+                    let wt = MatRef::transposed(d.ws, k, g.c_out);
+                    if g.is_pointwise() {
+                        sgemm(dxb, false, wt, gm, d.gemm_thr)?;
+                    } else {
+                        T::with_scratch(1, k * n, |dcol| -> Result<()> {
+                            sgemm(dcol, false, wt, gm, d.gemm_thr)?;
+                            col2im_add(g, dcol, dxb);
+                            Ok(())
+                        })?;
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        Ok((dw, db))
     }
 
     fn cpu_fwd_t<T: Elem>(
