@@ -20,7 +20,7 @@ use candle_core::{
 
 use rayon::prelude::*;
 
-use super::matmul::{gemm_threads, sgemm, Elem, MatRef};
+use super::matmul::{gemm_threads, sgemm, Elem, MatRef, PooledVec};
 
 /// Shape bookkeeping of one convolution (dilation 1, one group).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -226,7 +226,7 @@ struct ConvOp {
     extra: Option<Extra>,
     /// Whether forward keeps its im2col matrices for the weight gradient.
     keep_col: bool,
-    col: Mutex<Option<Arc<CpuStorage>>>,
+    col: Mutex<Option<Arc<dyn std::any::Any + Send + Sync>>>,
 }
 
 /// A contiguous CPU slice of a storage, or an error naming the op.
@@ -499,9 +499,9 @@ impl ConvOp {
         } else {
             (false, threads)
         };
-        let mut col = keep_col.then(|| vec![zero; g.batch * k * n]);
+        let mut col = keep_col.then(|| PooledVec::<T>::take(g.batch * k * n));
         let ys = SharedMut::new(&mut y);
-        let cols = col.as_deref_mut().map(SharedMut::new);
+        let cols = col.as_mut().map(|c| SharedMut::new(c.as_mut_slice()));
         let run = |&(b, r0, r1): &(usize, usize, usize)| -> Result<()> {
             let xb = x
                 .get(b * g.x_len()..(b + 1) * g.x_len())
@@ -567,7 +567,7 @@ impl ConvOp {
             tasks.iter().try_for_each(run)?;
         }
         if let (Some(col), Ok(mut slot)) = (col, self.col.lock()) {
-            *slot = Some(Arc::new(T::to_cpu_storage_owned(col)));
+            *slot = Some(Arc::new(col));
         }
         Ok(y)
     }
@@ -611,7 +611,10 @@ impl ConvOp {
             None
         };
         let cached: Option<&[T]> = match cached.as_deref() {
-            Some(c) => Some(c.as_slice::<T>()?),
+            Some(c) => match c.downcast_ref::<PooledVec<T>>() {
+                Some(c) => Some(c.as_slice()),
+                None => bail!("conv2d backward: kept im2col matrix has another element type"),
+            },
             None => None,
         };
         let threads = gemm_threads();

@@ -2,6 +2,8 @@
 //! pass that sends each output's gradient to the first maximum of its window, as PyTorch does.
 //! candle's own max-pool backward only handles kernel == stride without padding.
 
+use rayon::prelude::*;
+
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 
 use super::conv::cpu_slice;
@@ -83,10 +85,7 @@ impl MaxPool {
         let g = PoolGeom::new(l.dims(), self.k, self.s, self.p)?;
         let x = cpu_slice::<T>(st, l, "max_pool2d")?;
         let mut y = vec![T::from_f64(0.0); g.planes * g.h_out * g.w_out];
-        for (plane, out) in x
-            .chunks_exact(g.h * g.w)
-            .zip(y.chunks_exact_mut(g.h_out * g.w_out))
-        {
+        let pool_plane = |(plane, out): (&[T], &mut [T])| {
             for oy in 0..g.h_out {
                 let y0 = (oy * g.s).saturating_sub(g.p);
                 let y1 = (oy * g.s + g.k - g.p).min(g.h);
@@ -104,6 +103,16 @@ impl MaxPool {
                     out[oy * g.w_out + ox] = m;
                 }
             }
+        };
+        let (hw, hw_out) = (g.h * g.w, g.h_out * g.w_out);
+        if rayon::current_num_threads() > 1 && g.planes > 1 {
+            x.par_chunks_exact(hw)
+                .zip(y.par_chunks_exact_mut(hw_out))
+                .for_each(pool_plane);
+        } else {
+            x.chunks_exact(hw)
+                .zip(y.chunks_exact_mut(hw_out))
+                .for_each(pool_plane);
         }
         Ok((T::to_cpu_storage_owned(y), g.out_shape(l.dims())))
     }
@@ -180,18 +189,25 @@ impl MaxPoolBackward {
         let x = cpu_slice::<T>(s1, l1, "max_pool2d backward")?;
         let dy = cpu_slice::<T>(s2, l2, "max_pool2d backward")?;
         let mut dx = vec![T::from_f64(0.0); x.len()];
-        let hw_out = g.h_out * g.w_out;
-        for ((plane, dplane), gy) in x
-            .chunks_exact(g.h * g.w)
-            .zip(dx.chunks_exact_mut(g.h * g.w))
-            .zip(dy.chunks_exact(hw_out))
-        {
+        let (hw, hw_out) = (g.h * g.w, g.h_out * g.w_out);
+        let scatter = |((plane, dplane), gy): ((&[T], &mut [T]), &[T])| {
             for oy in 0..g.h_out {
                 for ox in 0..g.w_out {
                     let i = g.argmax(plane, oy, ox);
                     dplane[i] += gy[oy * g.w_out + ox];
                 }
             }
+        };
+        if rayon::current_num_threads() > 1 && g.planes > 1 {
+            x.par_chunks_exact(hw)
+                .zip(dx.par_chunks_exact_mut(hw))
+                .zip(dy.par_chunks_exact(hw_out))
+                .for_each(scatter);
+        } else {
+            x.chunks_exact(hw)
+                .zip(dx.chunks_exact_mut(hw))
+                .zip(dy.chunks_exact(hw_out))
+                .for_each(scatter);
         }
         Ok((T::to_cpu_storage_owned(dx), l1.shape().clone()))
     }
