@@ -6,7 +6,8 @@
 //! Both sides are long-lived processes speaking the same line protocol (`CASE ITERS` in, one
 //! JSON line of per-iteration milliseconds out); models are built on first use and warmed up,
 //! so process start and construction are not timed. The Rust side is the `torch_compare`
-//! bench of `linedet3d` (mimalloc) or `torch_compare_glibc` (system allocator).
+//! bench of `linedet3d` (mimalloc) or `torch_compare_glibc` (system allocator), run with the
+//! environment in [`OURS_ENV`].
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
@@ -53,6 +54,13 @@ pub struct BenchTorchArgs {
     #[arg(long)]
     pub no_net: bool,
 }
+
+/// Environment of the Rust side unless the caller sets these variables (chosen by
+/// measurement, see `docs/performance.md`): candle's own element-wise thread pool off (its
+/// busy-waiting workers fight the rayon threads our convolutions run on), and mimalloc keeping
+/// freed memory instead of returning it to the system (each training step would otherwise
+/// fault its large buffers in again).
+const OURS_ENV: [(&str, &str); 2] = [("CANDLE_NUM_THREADS", "1"), ("MIMALLOC_PURGE_DELAY", "-1")];
 
 /// Timed iterations per round of a case (steps of about 0.1 s to 1 s get few).
 fn default_iters(case: &str) -> usize {
@@ -305,6 +313,11 @@ pub fn run(args: BenchTorchArgs) -> anyhow::Result<()> {
         let rust = |exe: &PathBuf| {
             let mut c = Command::new(exe);
             c.env("RAYON_NUM_THREADS", &t);
+            for (key, value) in OURS_ENV {
+                if std::env::var_os(key).is_none() {
+                    c.env(key, value);
+                }
+            }
             c
         };
         let mut sides: Vec<(&'static str, Side)> =
@@ -353,6 +366,17 @@ pub fn run(args: BenchTorchArgs) -> anyhow::Result<()> {
     };
     println!(
         "\nmachine: {nproc} CPUs; load average (1/5/15 min) {load_start} at start, {load_end} at end"
+    );
+    let env: Vec<String> = OURS_ENV
+        .iter()
+        .map(|(k, v)| match std::env::var(k) {
+            Ok(set) => format!("{k}={set} (caller's)"),
+            Err(_) => format!("{k}={v}"),
+        })
+        .collect();
+    println!(
+        "ours ran with RAYON_NUM_THREADS = threads, {}",
+        env.join(", ")
     );
     println!("median ms over all timed iterations [min-max]; ratio = ours / PyTorch at the same threads; vs best = ours / PyTorch's best over thread counts\n");
     print!("| case | threads | ours (ms) | PyTorch (ms) | ratio | vs best PyTorch |");
