@@ -21,9 +21,11 @@
 //!    to [`RefineConfig::fine_max_points`]) full-resolution points.
 //! 4. **Hypotheses and the fit score.** The start pose and, when the top is nearly square,
 //!    its 90 degree alternative are refined; when the best fit is weak (coverage below
-//!    [`RefineConfig::min_coverage`] or score below [`RefineConfig::min_score`]), shifts, yaws
-//!    and tilts of the start, then of the best fit so far, are refined too. The result with the
-//!    best [`FitQuality::score`] wins. The 180 degree twin about z is the same rectangle (the fit
+//!    [`RefineConfig::min_coverage`] or score below [`RefineConfig::min_score`]), near and far
+//!    shifts, yaws and tilts of the start, then of the best fit so far, are refined too. The
+//!    result with the best [`FitQuality::score`] wins; the score wants rim points all along the
+//!    outline, nothing above it, and the surface dropping just outside it
+//!    ([`FitQuality::edge_drop`]), so a rectangle laid on the floor loses to the bin. The 180 degree twin about z is the same rectangle (the fit
 //!    is symmetric under it), so it needs no run of its own. The start pose is scored the same
 //!    way; when the refined pose does not score
 //!    higher, the start comes back with `improved = false`.
@@ -80,7 +82,7 @@ pub struct RefineConfig {
     pub far_turn_deg: f64,
     /// Results whose translation moved more than this from the start are discarded (mm).
     pub max_shift_mm: f64,
-    /// Offsets tried then: this shift (mm) along each bin axis and this yaw (degrees) each way.
+    /// Offsets tried then: this shift (mm) and 2.5 times it along each bin axis, each way.
     pub offset_mm: f64,
     /// Yaw and tilts of the offset hypotheses (degrees).
     pub offset_yaw_deg: f64,
@@ -106,10 +108,10 @@ impl Default for RefineConfig {
             ransac_iterations: 300,
             max_tilt_deg: 25.0,
             square_ratio: 0.15,
-            min_coverage: 0.6,
+            min_coverage: 0.75,
             min_score: 0.5,
             far_turn_deg: 30.0,
-            max_shift_mm: 150.0,
+            max_shift_mm: 250.0,
             offset_mm: 40.0,
             offset_yaw_deg: 12.0,
             min_points: 40,
@@ -132,9 +134,16 @@ pub struct FitQuality {
     pub wall_inliers: usize,
     /// Fraction `[0, 1]` of the outline's along-side bins that hold a rim point.
     pub coverage: f64,
-    /// `coverage * clear * exp(-(inlier_rms^2 + boundary_rms^2) / (2 sigma^2))`, in `[0, 1]`,
-    /// where `clear` is the fraction of ring points not above the rim (up to 60 mm);
-    /// higher is better. A correct pose scores about 0.6-0.95 on a fully visible rim.
+    /// Evidence that the surface drops at the outline, `[0, 1]`: one minus the median over
+    /// the sides (with at least `min_points / 4` points there) of the fraction of points
+    /// 25-60 mm outside that side which lie at rim height rather than below it. A bin's
+    /// outline has floor or walls below it outside (1); a rectangle fitted on the floor or on a
+    /// large flat top has the same plane continuing past it (near 0). Sides without data
+    /// count as dropping.
+    pub edge_drop: f64,
+    /// `coverage * clear * edge_drop * exp(-(inlier_rms^2 + boundary_rms^2) / (2 sigma^2))`,
+    /// in `[0, 1]`, where `clear` is the fraction of ring points not above the rim (up to
+    /// 60 mm); higher is better. A correct pose scores about 0.6-0.95 on a fully visible rim.
     pub score: f64,
 }
 
@@ -678,10 +687,23 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     let to_bin = ToBin::new(pose);
     let (mut rim, mut walls, mut above, mut sum_z2) = (0usize, 0usize, 0usize, 0.0);
     let mut top = Vec::new();
+    // Per side: points just outside it at rim height, and all points there up to rim height.
+    let mut beyond = [(0usize, 0usize); 4];
     for p in points {
         let b = to_bin.apply(p);
         let dz = b.z - geo.top_z;
         let out = geo.outside(&b);
+        if (EDGE_DROP_NEAR_MM..=EDGE_DROP_FAR_MM).contains(&out) && dz <= tol {
+            let side = if b.x.abs() - geo.half_l >= b.y.abs() - geo.half_w {
+                usize::from(b.x < 0.0)
+            } else {
+                2 + usize::from(b.y < 0.0)
+            };
+            beyond[side].1 += 1;
+            if dz >= -tol {
+                beyond[side].0 += 1;
+            }
+        }
         if dz.abs() <= tol {
             if out <= 3.0 && out >= -cfg.ring_inner_mm {
                 rim += 1;
@@ -727,15 +749,43 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     } else {
         0.0
     };
-    let score = coverage * clear * (-(inlier_rms_mm.powi(2) + boundary_rms_mm.powi(2)) / s2).exp();
+    let edge_drop = edge_drop(&beyond, (cfg.min_points / 4).max(1));
+    let score = coverage
+        * clear
+        * edge_drop
+        * (-(inlier_rms_mm.powi(2) + boundary_rms_mm.powi(2)) / s2).exp();
     FitQuality {
         inlier_rms_mm,
         boundary_rms_mm,
         rim_inliers: rim,
         wall_inliers: walls,
         coverage,
+        edge_drop,
         score,
     }
+}
+
+/// Inner and outer distance (mm) of the band outside the outline where [`FitQuality::edge_drop`]
+/// looks for the surface continuing at rim height (beyond a flange or rounded lip).
+const EDGE_DROP_NEAR_MM: f64 = 25.0;
+const EDGE_DROP_FAR_MM: f64 = 60.0;
+
+/// `1 - median` over the sides of the fraction of points beyond a side at rim height;
+/// `beyond[side] = (at rim height, all up to rim height)`; sides with fewer than `min` points
+/// count as 0 (dropping).
+fn edge_drop(beyond: &[(usize, usize); 4], min: usize) -> f64 {
+    let mut f: Vec<f64> = beyond
+        .iter()
+        .map(|&(level, all)| {
+            if all >= min {
+                level as f64 / all as f64
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    f.sort_by(f64::total_cmp);
+    1.0 - 0.5 * (f[1] + f[2])
 }
 
 fn check_pose(pose: &Pose) -> Result<(), GeomError> {
@@ -782,8 +832,15 @@ fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig) -> Vec<Pose> {
     let d = cfg.offset_mm;
     let a = cfg.offset_yaw_deg.to_radians();
     let mut out = Vec::new();
-    for shift in [x * d, -x * d, y * d, -y * d] {
-        out.push(Pose::new(centre.rotation, centre.translation_mm + shift));
+    // Near shifts, then far ones (a start stuck on part of the rim, e.g. slid along the bin's
+    // length by a rim that is partly out of view or occluded).
+    for k in [1.0, 2.5] {
+        for shift in [x * d, -x * d, y * d, -y * d] {
+            out.push(Pose::new(
+                centre.rotation,
+                centre.translation_mm + shift * k,
+            ));
+        }
     }
     for axis in [Vector3::z_axis(), Vector3::x_axis(), Vector3::y_axis()] {
         for s in [a, -a] {

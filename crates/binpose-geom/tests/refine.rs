@@ -232,3 +232,56 @@ proptest! {
         }
     }
 }
+
+/// A rectangle of the bin's size lying on a flat floor has rim-level points all around it
+/// (full coverage, a perfect plane) but nothing drops at its outline: it must score far below
+/// the true bin, and the refinement must not move onto it.
+#[test]
+fn rectangle_on_open_floor_scores_low() {
+    let gt = truth();
+    let mut pts = scene(&bin(), &gt, 4.0, false, 5);
+    let (x, _, z) = gt.axes();
+    // A wide floor beside the bin (at the scene floor's height), 1 m along the bin's x axis.
+    let h = bin().height_mm;
+    for i in 0..250 {
+        for j in 0..200 {
+            let p = gt.translation_mm
+                + x * (900.0 + 4.0 * i as f64)
+                + gt.axes().1 * (-400.0 + 4.0 * j as f64)
+                - z * (h / 2.0);
+            pts.push([p.x as f32, p.y as f32, p.z as f32]);
+        }
+    }
+    let cfg = RefineConfig::default();
+    let on_floor = Pose::new(gt.rotation, gt.translation_mm + x * 1400.0 - z * h);
+    let fake = score_pose(&pts, &on_floor, &bin(), &cfg).unwrap();
+    let real = score_pose(&pts, &gt, &bin(), &cfg).unwrap();
+    assert!(fake.coverage > 0.9, "{fake:?}");
+    assert!(fake.edge_drop < 0.1, "{fake:?}");
+    assert!(fake.score < 0.1 && real.score > 0.6, "{fake:?} vs {real:?}");
+    assert!(real.edge_drop > 0.9, "{real:?}");
+}
+
+/// Part of the bin out of view (its -x end cut off), the start slid 160 mm along the length
+/// and turned a little: the far shifts find the rim again.
+#[test]
+fn recovers_a_start_slid_along_a_partly_visible_bin() {
+    let gt = truth();
+    let b = bin();
+    let (x, _, _) = gt.axes();
+    let cut = -b.length_mm / 2.0 + 150.0;
+    let pts: Vec<[f32; 3]> = scene(&b, &gt, 4.0, true, 6)
+        .into_iter()
+        .filter(|p| {
+            let v = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - gt.translation_mm;
+            v.dot(&x) > cut
+        })
+        .collect();
+    let start = Pose::new(
+        gt.rotation * Rotation3::from_axis_angle(&Vector3::z_axis(), 4f64.to_radians()),
+        gt.translation_mm + x * 160.0,
+    );
+    let out = refine_pose(&pts, &start, &b, &RefineConfig::default()).unwrap();
+    let (e_t, e_r) = errors(&gt, &out.pose);
+    assert!(e_t < 5.0 && e_r < 0.5, "{e_t} mm {e_r} deg, {:?}", out.fit);
+}
