@@ -560,6 +560,9 @@ fn estimate_half_sizes(segs: &[(Seg2, usize)], phi: f64) -> [f64; 2] {
     half
 }
 
+/// Relative difference below which two plane hypotheses' supports are a tie.
+const SUPPORT_TIE_REL: f64 = 1e-6;
+
 /// Robust bin pose from all predicted segments (mm, camera frame) and their scores.
 ///
 /// * `segments`, `scores`: `[n]` predictions, `n >= 2`, scores >= 0 used as weights (only the
@@ -623,10 +626,15 @@ pub fn robust_pose_from_segments(
             Err(e) => last_err = Some(e),
         }
     }
-    let best = fits.iter().enumerate().max_by(|(_, a), (_, b)| {
-        a.0.total_cmp(&b.0)
-            .then(b.2.residual_mm.total_cmp(&a.2.residual_mm))
-    });
+    // Highest support; supports equal up to rounding (hypotheses with the same inliers, seeded
+    // from different pairs) are a tie, broken by the lower residual and then by order, so the
+    // choice does not hang on the last bits of the inputs.
+    let max_support = fits.iter().map(|f| f.0).fold(f64::NEG_INFINITY, f64::max);
+    let best = fits
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.0 >= max_support - SUPPORT_TIE_REL * max_support.abs())
+        .min_by(|(_, a), (_, b)| a.2.residual_mm.total_cmp(&b.2.residual_mm));
     let Some((best_i, (best_support, best_plane, _))) = best else {
         return Err(last_err.unwrap_or(GeomError::NoPlane {
             reason: "no plane hypothesis".to_string(),
@@ -741,6 +749,7 @@ fn fit_in_plane(
     // Inliers and residual against the final rectangle.
     let axes = rect.axes();
     let mut inliers = Vec::new();
+    let mut inlier_axes = [false; 2];
     let (mut sq, mut count) = (0.0, 0usize);
     for g in &in_plane {
         let Some(ax) = axis_of(g, rect.phi, angle_tol) else {
@@ -753,11 +762,22 @@ fn fit_in_plane(
             .collect();
         if res.iter().all(|r| r.abs() < scale) {
             inliers.push(g.index);
+            inlier_axes[ax] = true;
             for (r, d) in res.iter().zip(g.plane_d) {
                 sq += r * r + d * d;
                 count += 1;
             }
         }
+    }
+    // Sides along one axis only leave the rectangle free to slide along it: no pose.
+    if !(inlier_axes[0] && inlier_axes[1]) {
+        return Err(GeomError::NoRectangle {
+            reason: format!(
+                "the {} segment(s) on the fitted rectangle lie along one of its axes only, \
+                 which leaves its position along that axis undetermined",
+                inliers.len()
+            ),
+        });
     }
     inliers.sort_unstable();
     let support: f64 = all

@@ -164,6 +164,23 @@ fn degenerate_input_is_a_typed_error() {
     ));
 }
 
+/// Sides along one axis only (here the two long sides of a 600 x 400 top) leave the rectangle
+/// free to slide along them: an error, not an arbitrary position (it used to depend on the
+/// last bits of the input).
+#[test]
+fn parallel_sides_only_do_not_fix_the_position() {
+    let cfg = RobustConfig::default();
+    let a = Segment3::from_array([-300.0, -200.0, 1000.0, 300.0, -200.0, 1000.0]);
+    let b = Segment3::from_array([-250.0, 200.0, 1000.0, 250.0, 200.0, 1000.0]);
+    let out = robust_pose_from_segments(&[a, b], &[1.0, 1.0], 200.0, Some([600.0, 400.0]), &cfg);
+    assert!(matches!(out, Err(GeomError::NoRectangle { .. })), "{out:?}");
+    // With a short side too the position is fixed.
+    let c = Segment3::from_array([300.0, -200.0, 1000.0, 300.0, 200.0, 1000.0]);
+    let fit = robust_pose_from_segments(&[a, b, c], &[1.0; 3], 200.0, Some([600.0, 400.0]), &cfg)
+        .unwrap();
+    assert!((fit.pose.translation_mm.x).abs() < 1.0, "{:?}", fit.pose);
+}
+
 proptest! {
     #[test]
     fn never_panics(lines in prop::collection::vec(prop::array::uniform6(-1e3..1e3f64), 0..10),
