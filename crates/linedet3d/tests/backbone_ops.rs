@@ -373,8 +373,8 @@ fn max_pool_ties_go_to_the_first_maximum() {
 }
 
 /// Output and every gradient of a fused convolution (scale, shift, residual, ReLU) run inside
-/// a rayon pool of `threads` threads; `train` tracks the weight (the im2col matrices are kept
-/// for backward), otherwise only `x` and the residual are tracked.
+/// a rayon pool of `threads` threads; `train` tracks the weight (its gradient is computed),
+/// otherwise only `x` and the residual are tracked.
 fn fused_run_in_pool(
     threads: usize,
     x: &Tensor,
@@ -451,10 +451,38 @@ fn thread_split_matches_one_thread() {
                 );
             }
         };
-        // Whole-image products (weight trained) against row bands (weight frozen).
+        // Outputs (cut into row bands when the image is large) against candle's own
+        // convolution followed by the same epilogue as separate ops.
         let one_train = fused_run_in_pool(1, &x, &wt, (s, p), true);
         let one_frozen = fused_run_in_pool(1, &x, &wt, (s, p), false);
-        close(&one_train[..3], &one_frozen, "bands vs whole images");
+        let reference = {
+            let c_out = wt.dim(0).unwrap();
+            let col = |f: &dyn Fn(usize) -> f32| {
+                let v: Vec<f32> = (0..c_out).map(f).collect();
+                Tensor::from_vec(v, (1, c_out, 1, 1), &Device::Cpu).unwrap()
+            };
+            let y = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            let res = tensor(y.dims(), 2.7);
+            y.broadcast_mul(&col(&|c| 0.5 + 0.25 * c as f32))
+                .unwrap()
+                .broadcast_add(&col(&|c| 0.1 * c as f32 - 0.2))
+                .unwrap()
+                .add(&res)
+                .unwrap()
+                .relu()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        close(
+            &[reference.clone()],
+            &one_train[..1],
+            "trained weight vs candle",
+        );
+        close(&[reference], &one_frozen[..1], "frozen weight vs candle");
+        close(&one_train[..3], &one_frozen, "trained vs frozen weight");
         for train in [true, false] {
             let one = if train { &one_train } else { &one_frozen };
             for threads in [2, 3] {

@@ -6,13 +6,19 @@
 //! (`W` seen as `[Cout, Cin*kh*kw]`), then `y = act(acc * scale[c] + shift[c] + bias[c] + r)`.
 //! Backward: `g = dy * (y > 0)` (ReLU), `gacc = g * scale[c]`, `dW = sum_b gacc_b @ col_b^T`,
 //! `dx_b = col2im(W^T @ gacc_b)`, `dbias = sum g`, `dr = g`. A 1x1, stride-1, unpadded
-//! convolution skips im2col and multiplies the input map itself. The im2col matrix is kept from
-//! the forward pass when the weight needs a gradient, so backward does not rebuild it.
+//! convolution skips im2col and multiplies the input map itself.
+//!
+//! Threads and memory: forward runs one task per image and row band (bands of about
+//! [`BAND_FLOATS`] im2col elements, so the band stays in the core's cache, and enough bands
+//! that a single image uses every thread of the rayon pool); each task's im2col band lives in a
+//! per-thread scratch buffer. Backward splits the batch into one contiguous group of images
+//! per thread, each with its own partial `dW`, summed in group order. The weight gradient
+//! rebuilds each image's im2col matrix in a scratch buffer instead of keeping the whole
+//! batch's matrices from forward: the rebuild stays in cache, the kept matrices (tens of MB per
+//! training step) did not, and measured that way the step is faster.
 //!
 //! Unlike candle's `conv2d`, any input height and width (odd, even, of different parity) works
 //! in both directions, and the backward pass is two matrix products instead of a loop.
-
-use std::sync::{Arc, Mutex};
 
 use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Storage, Tensor,
@@ -20,7 +26,7 @@ use candle_core::{
 
 use rayon::prelude::*;
 
-use super::matmul::{gemm_threads, sgemm, Elem, MatRef, PooledVec};
+use super::matmul::{gemm_threads, sgemm, Elem, MatRef};
 
 /// Shape bookkeeping of one convolution (dilation 1, one group).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -224,9 +230,6 @@ struct ConvOp {
     pad: usize,
     epi: ConvEpilogue,
     extra: Option<Extra>,
-    /// Whether forward keeps its im2col matrices for the weight gradient.
-    keep_col: bool,
-    col: Mutex<Option<Arc<dyn std::any::Any + Send + Sync>>>,
 }
 
 /// A contiguous CPU slice of a storage, or an error naming the op.
@@ -434,7 +437,6 @@ struct BwdData<'a, T> {
     ws: &'a [T],
     gr: &'a [T],
     ys: &'a [T],
-    cached: Option<&'a [T]>,
     need: Needs,
     gemm_thr: usize,
 }
@@ -477,15 +479,10 @@ impl ConvOp {
         let epi = EpiConsts::new(self, g, extra);
         let threads = gemm_threads();
         let wm = MatRef::row_major(w, g.c_out, k);
-        let keep_col = self.keep_col && !g.is_pointwise();
         // Work items: (image, first output row, end output row). Images run in parallel; an
         // image is also split into row bands, so that its im2col band stays in cache and a
         // batch smaller than the thread count still uses every thread.
-        let rows_per_task = if keep_col {
-            g.h_out
-        } else {
-            rows_per_task(g, threads)
-        };
+        let rows_per_task = rows_per_task(g, threads);
         let tasks: Vec<(usize, usize, usize)> = (0..g.batch)
             .flat_map(|b| {
                 (0..g.h_out)
@@ -499,9 +496,7 @@ impl ConvOp {
         } else {
             (false, threads)
         };
-        let mut col = keep_col.then(|| PooledVec::<T>::take(g.batch * k * n));
         let ys = SharedMut::new(&mut y);
-        let cols = col.as_mut().map(|c| SharedMut::new(c.as_mut_slice()));
         let run = |&(b, r0, r1): &(usize, usize, usize)| -> Result<()> {
             let xb = x
                 .get(b * g.x_len()..(b + 1) * g.x_len())
@@ -514,12 +509,6 @@ impl ConvOp {
                 let yb = unsafe { ys.slice(b * g.y_len(), g.y_len()) }?;
                 if g.is_pointwise() {
                     sgemm(yb, false, wm, MatRef::row_major(xb, k, n), gemm_thr)?;
-                } else if let Some(cols) = &cols {
-                    // SAFETY: image b's im2col matrix is written by this task only.
-                    #[allow(unsafe_code)]
-                    let cb = unsafe { cols.slice(b * k * n, k * n) }?;
-                    im2col(g, xb, cb);
-                    sgemm(yb, false, wm, MatRef::row_major(cb, k, n), gemm_thr)?;
                 } else {
                     T::with_scratch(0, k * n, |cb| {
                         im2col(g, xb, cb);
@@ -566,9 +555,6 @@ impl ConvOp {
         } else {
             tasks.iter().try_for_each(run)?;
         }
-        if let (Some(col), Ok(mut slot)) = (col, self.col.lock()) {
-            *slot = Some(Arc::new(col));
-        }
         Ok(y)
     }
 
@@ -605,18 +591,6 @@ impl ConvOp {
         let g = ConvGeom::new(x.dims(), w.dims(), self.stride, self.pad)?;
         let zero = T::from_f64(0.0);
         let what = "conv2d backward";
-        let cached = if need.w && !g.is_pointwise() {
-            self.col.lock().ok().and_then(|c| c.clone())
-        } else {
-            None
-        };
-        let cached: Option<&[T]> = match cached.as_deref() {
-            Some(c) => match c.downcast_ref::<PooledVec<T>>() {
-                Some(c) => Some(c.as_slice()),
-                None => bail!("conv2d backward: kept im2col matrix has another element type"),
-            },
-            None => None,
-        };
         let threads = gemm_threads();
         // Batch split: contiguous groups of images, one per thread, each with its own partial
         // weight gradient; partials are summed in group order (deterministic for a given
@@ -643,7 +617,6 @@ impl ConvOp {
                             ws,
                             gr,
                             ys,
-                            cached,
                             need,
                             gemm_thr,
                         };
@@ -759,9 +732,6 @@ impl ConvOp {
                     let acc = b > b0;
                     if g.is_pointwise() {
                         sgemm(dw, acc, gm, MatRef::transposed(xb, n, k), d.gemm_thr)?;
-                    } else if let Some(c) = d.cached.and_then(|c| c.get(b * k * n..(b + 1) * k * n))
-                    {
-                        sgemm(dw, acc, gm, MatRef::transposed(c, n, k), d.gemm_thr)?;
                     } else {
                         T::with_scratch(0, k * n, |col| {
                             im2col(g, xb, col);
@@ -915,8 +885,6 @@ fn run(
         pad: padding,
         epi: epi.clone(),
         extra: extra.map(|e| e.1),
-        keep_col: weight.track_op() && !g.is_pointwise(),
-        col: Mutex::new(None),
     };
     let x = x.contiguous()?;
     let weight = weight.contiguous()?;

@@ -2,8 +2,6 @@
 //! CPU matmul uses), so the convolution can multiply straight into the buffers it owns, with
 //! any strides (transposes are free) and with or without accumulation.
 
-use std::sync::Mutex;
-
 use candle_core::{bail, Result, WithDType};
 
 /// Element types the hand-written kernels support (f32 for speed, f64 for gradient checks).
@@ -14,70 +12,6 @@ pub(crate) trait Elem: WithDType {
     /// at once). Contents on entry are unspecified: `f` must write every element it reads. If the
     /// slot is already in use on this thread, `f` gets a fresh buffer instead.
     fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
-
-    /// The process-wide pool of buffers behind [`PooledVec`].
-    fn pool() -> &'static Mutex<Vec<Vec<Self>>>;
-}
-
-/// Most bytes the pool of [`PooledVec`] buffers keeps while they are unused.
-const POOL_MAX_BYTES: usize = 512 << 20;
-
-/// A buffer of `len` elements taken from a process-wide pool and given back to it on drop, so
-/// that the large im2col matrices kept from one training step to its backward pass reuse the
-/// memory of the previous step instead of fresh pages (the allocator returns big blocks to the
-/// system, and faulting them in again costs as much as the im2col itself). Contents on
-/// creation are unspecified (the previous user's values or zeros).
-pub(crate) struct PooledVec<T: Elem> {
-    buf: Vec<T>,
-    len: usize,
-}
-
-impl<T: Elem> PooledVec<T> {
-    /// The smallest pooled buffer holding `len` elements (and at most twice that), or a new one.
-    pub fn take(len: usize) -> Self {
-        let found = T::pool().lock().ok().and_then(|mut pool| {
-            let best = pool
-                .iter()
-                .enumerate()
-                .filter(|(_, b)| b.len() >= len && b.len() <= 2 * len.max(1))
-                .min_by_key(|(_, b)| b.len())
-                .map(|(i, _)| i)?;
-            Some(pool.swap_remove(best))
-        });
-        let buf = found.unwrap_or_else(|| vec![T::from_f64(0.0); len]);
-        Self { buf, len }
-    }
-
-    /// The buffer's `len` elements.
-    pub fn as_slice(&self) -> &[T] {
-        self.buf.get(..self.len).unwrap_or(&[])
-    }
-
-    /// The buffer's `len` elements, mutable.
-    pub fn as_mut_slice(&mut self) -> &mut [T] {
-        let len = self.len;
-        self.buf.get_mut(..len).unwrap_or(&mut [])
-    }
-}
-
-impl<T: Elem> Drop for PooledVec<T> {
-    fn drop(&mut self) {
-        let buf = std::mem::take(&mut self.buf);
-        if let Ok(mut pool) = T::pool().lock() {
-            let elem = std::mem::size_of::<T>();
-            let mut total: usize = pool.iter().map(|b| b.len() * elem).sum();
-            // Make room by dropping the largest pooled buffers first.
-            while total + buf.len() * elem > POOL_MAX_BYTES && !pool.is_empty() {
-                let Some(i) = (0..pool.len()).max_by_key(|&i| pool[i].len()) else {
-                    break;
-                };
-                total -= pool.swap_remove(i).len() * elem;
-            }
-            if total + buf.len() * elem <= POOL_MAX_BYTES {
-                pool.push(buf);
-            }
-        }
-    }
 }
 
 /// Runs `f` on the first `len` elements of `cell`'s buffer, growing it (never shrinking) as
@@ -101,11 +35,6 @@ fn with_cell<T: WithDType, R>(
 macro_rules! elem_with_scratch {
     ($t:ty) => {
         impl Elem for $t {
-            fn pool() -> &'static Mutex<Vec<Vec<Self>>> {
-                static POOL: Mutex<Vec<Vec<$t>>> = Mutex::new(Vec::new());
-                &POOL
-            }
-
             fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
                 thread_local! {
                     static SCRATCH: [std::cell::RefCell<Vec<$t>>; 3] = const {
