@@ -45,6 +45,8 @@ pub struct ScanResult {
     pub outcomes: Vec<(SolverKind, SolverOutcome)>,
     /// Network time (resize, normalise, forward), ms.
     pub detect_ms: f64,
+    /// Per solver (same order as `outcomes`), the solver's own time, ms.
+    pub solve_ms: Vec<f64>,
 }
 
 /// Runs every scan of `split`; never stops at a bad scan (it becomes a failure with its
@@ -70,6 +72,7 @@ pub fn evaluate(
             detections: None,
             outcomes: Vec::new(),
             detect_ms: f64::NAN,
+            solve_ms: Vec::new(),
         };
         let fail_all = |result: &mut ScanResult, why: String| {
             result.outcomes = solvers
@@ -105,13 +108,12 @@ pub fn evaluate(
                 (l > 0.0 && w > 0.0).then_some([l.max(w), l.min(w)])
             },
         };
-        let m = &sample.transform_bin_to_camera;
-        let r_gt = Matrix3::new(
-            m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
-        );
-        let t_gt = Vector3::new(m[0][3], m[1][3], m[2][3]);
+        let (r_gt, t_gt) = ground_truth(&sample.transform_bin_to_camera);
         for &solver in solvers {
-            let outcome = match solve(&dets, &size, solver, &sample.cloud) {
+            let t_solve = Instant::now();
+            let solved = solve(&dets, &size, solver, &sample.cloud);
+            result.solve_ms.push(t_solve.elapsed().as_secs_f64() * 1e3);
+            let outcome = match solved {
                 Ok(e) => {
                     let r = e.pose.rotation.matrix();
                     match pose_errors(&r_gt, &t_gt, r, &e.pose.translation_mm) {
@@ -450,4 +452,259 @@ pub fn draw_comparison(
     )?;
     img.save_png(path)?;
     Ok(())
+}
+
+/// One method's result on one scan, whatever the method (the detector with one solver, a
+/// baseline): what [`evaluate_method`] returns and `cargo xtask compare` tabulates.
+#[derive(Clone, Debug)]
+pub struct MethodScan {
+    /// Scene folder.
+    pub scene: String,
+    /// Scan file stem.
+    pub scan_id: String,
+    /// Index of the sample in its split.
+    pub index: usize,
+    /// The pose's errors, or why there is none.
+    pub outcome: SolverOutcome,
+    /// The method's time on the scan (ms; the scan is already in memory), NaN when it did
+    /// not run.
+    pub ms: f64,
+}
+
+/// A method's results over a split.
+#[derive(Clone, Debug)]
+pub struct MethodRun {
+    /// Name in tables and file names (e.g. `letr3d-refined`, `cnn`, `classic`).
+    pub name: String,
+    /// One entry per scan of the split, in order.
+    pub scans: Vec<MethodScan>,
+}
+
+impl MethodRun {
+    /// The run's records for [`solver_summary`] and `pose-metrics`.
+    pub fn records(&self) -> Vec<pose_metrics::ScanRecord> {
+        self.scans
+            .iter()
+            .map(|r| match &r.outcome {
+                SolverOutcome::Solved { errors, .. } => {
+                    pose_metrics::ScanRecord::solved(&r.scene, &r.scan_id, *errors)
+                }
+                SolverOutcome::Failed(why) => {
+                    pose_metrics::ScanRecord::failed(&r.scene, &r.scan_id, why)
+                }
+            })
+            .collect()
+    }
+
+    /// Median time per scan over the scans it ran on (ms).
+    pub fn median_ms(&self) -> Option<f64> {
+        let mut t: Vec<f64> = self
+            .scans
+            .iter()
+            .map(|r| r.ms)
+            .filter(|t| t.is_finite())
+            .collect();
+        t.sort_by(f64::total_cmp);
+        t.get(t.len() / 2).copied()
+    }
+}
+
+/// The detector's results as one [`MethodRun`] per solver, named `PREFIX-SOLVER`; a scan's
+/// time is the network's plus that solver's.
+pub fn detector_runs(
+    results: &[ScanResult],
+    solvers: &[SolverKind],
+    prefix: &str,
+) -> Vec<MethodRun> {
+    solvers
+        .iter()
+        .map(|&solver| MethodRun {
+            name: format!("{prefix}-{}", solver.name()),
+            scans: results
+                .iter()
+                .filter_map(|r| {
+                    let k = r.outcomes.iter().position(|(s, _)| *s == solver)?;
+                    let solve_ms = r.solve_ms.get(k).copied().unwrap_or(f64::NAN);
+                    Some(MethodScan {
+                        scene: r.scene.clone(),
+                        scan_id: r.scan_id.clone(),
+                        index: r.index,
+                        outcome: r.outcomes[k].1.clone(),
+                        ms: r.detect_ms + solve_ms,
+                    })
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+/// Ground truth of a sample: rotation bin -> camera and translation (mm).
+fn ground_truth(m: &[[f64; 4]; 4]) -> (Matrix3<f64>, Vector3<f64>) {
+    (
+        Matrix3::new(
+            m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+        ),
+        Vector3::new(m[0][3], m[1][3], m[2][3]),
+    )
+}
+
+/// Runs `estimate` on every scan of `split` and scores its poses. `estimate` gets the loaded
+/// sample (cloud, bin dimensions and height; the ground truth is there too and must not be
+/// used) and returns the pose and a residual (mm, or NaN). Loading is not timed; a scan that
+/// cannot be loaded or estimated is a failure with its reason. `progress` sees every scan.
+pub fn evaluate_method(
+    dataset: &Dataset,
+    split: Split,
+    mut estimate: impl FnMut(&bin_cloud::Sample) -> Result<(binpose_geom::Pose, f64)>,
+    mut progress: impl FnMut(&MethodScan),
+) -> Vec<MethodScan> {
+    let mut out = Vec::with_capacity(dataset.len(split));
+    for (index, info) in dataset.infos(split).iter().enumerate() {
+        let scan_id = info
+            .scan_path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| format!("{index}"));
+        let mut scan = MethodScan {
+            scene: info.scene.clone(),
+            scan_id,
+            index,
+            outcome: SolverOutcome::Failed(String::new()),
+            ms: f64::NAN,
+        };
+        scan.outcome = match dataset.load(split, index) {
+            Err(e) => SolverOutcome::Failed(format!("loading: {e}")),
+            Ok(sample) => {
+                let start = Instant::now();
+                let est = estimate(&sample);
+                scan.ms = start.elapsed().as_secs_f64() * 1e3;
+                let (r_gt, t_gt) = ground_truth(&sample.transform_bin_to_camera);
+                match est {
+                    Err(e) => SolverOutcome::Failed(format!("{e:#}")),
+                    Ok((pose, residual_mm)) => {
+                        match pose_errors(
+                            &r_gt,
+                            &t_gt,
+                            pose.rotation.matrix(),
+                            &pose.translation_mm,
+                        ) {
+                            Ok(errors) => SolverOutcome::Solved {
+                                errors,
+                                residual_mm,
+                            },
+                            Err(err) => SolverOutcome::Failed(format!("errors: {err}")),
+                        }
+                    }
+                }
+            }
+        };
+        progress(&scan);
+        out.push(scan);
+    }
+    out
+}
+
+/// Per-scan CSV of any runs: `scene,scan_id,method,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure`.
+pub fn method_csv(runs: &[MethodRun]) -> String {
+    let mut out = String::from(
+        "scene,scan_id,method,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure\n",
+    );
+    let q = |s: &str| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s.to_string()
+        }
+    };
+    for run in runs {
+        for r in &run.scans {
+            match &r.outcome {
+                SolverOutcome::Solved {
+                    errors,
+                    residual_mm,
+                } => out.push_str(&format!(
+                    "{},{},{},{:.4},{:.4},{:.4},{:.3},{:.2},\n",
+                    q(&r.scene),
+                    q(&r.scan_id),
+                    q(&run.name),
+                    errors.e_te_cm,
+                    errors.e_re_deg,
+                    errors.e_re_nosym_deg,
+                    residual_mm,
+                    r.ms
+                )),
+                SolverOutcome::Failed(why) => out.push_str(&format!(
+                    "{},{},{},,,,,{:.2},{}\n",
+                    q(&r.scene),
+                    q(&r.scan_id),
+                    q(&run.name),
+                    r.ms,
+                    q(why)
+                )),
+            }
+        }
+    }
+    out
+}
+
+/// Error CDF charts of any runs (one curve each): `PREFIX_ete.png` and `PREFIX_ere.png` in `dir`.
+pub fn write_method_cdf_plots(runs: &[MethodRun], dir: &Path, prefix: &str) -> Result<()> {
+    for (file, title, label, pick) in [
+        ("ete", "translation error CDF", "e_TE (cm)", 0usize),
+        ("ere", "rotation error CDF", "e_RE (deg)", 1usize),
+    ] {
+        let mut plot = LinePlot::new(title, label, "fraction of scans");
+        for run in runs {
+            let values: Vec<f64> = run
+                .scans
+                .iter()
+                .filter_map(|r| match &r.outcome {
+                    SolverOutcome::Solved { errors, .. } => Some(if pick == 0 {
+                        errors.e_te_cm
+                    } else {
+                        errors.e_re_deg
+                    }),
+                    SolverOutcome::Failed(_) => None,
+                })
+                .collect();
+            plot = plot.with_series(&run.name, cdf_points(&values));
+        }
+        plot.render(640, 400)?
+            .save_png(&dir.join(format!("{prefix}_{file}.png")))?;
+    }
+    Ok(())
+}
+
+/// The report of any runs, in the shape of [`report`] (`solvers` keyed by run name;
+/// `median_detect_ms` is the median time per scan of the first run).
+pub fn method_report(runs: &[MethodRun], split: Split, model: &str, dataset: &str) -> EvalReport {
+    let mut solvers = BTreeMap::new();
+    let mut scenes: BTreeMap<String, BTreeMap<String, SolverSummary>> = BTreeMap::new();
+    for run in runs {
+        let recs = run.records();
+        solvers.insert(run.name.clone(), solver_summary(&recs));
+        let mut names: Vec<&str> = run.scans.iter().map(|r| r.scene.as_str()).collect();
+        names.sort_unstable();
+        names.dedup();
+        for scene in names {
+            let per: Vec<pose_metrics::ScanRecord> = recs
+                .iter()
+                .filter(|r| r.scene == scene)
+                .cloned()
+                .collect();
+            scenes
+                .entry(scene.to_string())
+                .or_default()
+                .insert(run.name.clone(), solver_summary(&per));
+        }
+    }
+    EvalReport {
+        split: split.name().to_string(),
+        n: runs.first().map_or(0, |r| r.scans.len()),
+        solvers,
+        scenes,
+        median_detect_ms: runs.first().and_then(MethodRun::median_ms),
+        model: model.to_string(),
+        dataset: dataset.to_string(),
+    }
 }
