@@ -477,7 +477,7 @@ fn thread_split_matches_one_thread() {
                 .unwrap()
         };
         close(
-            &[reference.clone()],
+            std::slice::from_ref(&reference),
             &one_train[..1],
             "trained weight vs candle",
         );
