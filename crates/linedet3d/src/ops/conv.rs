@@ -139,6 +139,12 @@ pub(crate) fn im2col_rows<T: Elem>(g: &ConvGeom, x: &[T], oy0: usize, oy1: usize
     if n == 0 {
         return;
     }
+    if g.stride > 1 && g.kh * g.kw >= 4 {
+        T::with_scratch(3, hw, |phases| {
+            im2col_rows_phased(g, x, oy0, oy1, col, phases)
+        });
+        return;
+    }
     let mut rows = col.chunks_exact_mut(n);
     for plane in x.chunks_exact(hw).take(g.c_in) {
         for ki in 0..g.kh {
@@ -165,6 +171,76 @@ pub(crate) fn im2col_rows<T: Elem>(g: &ConvGeom, x: &[T], oy0: usize, oy1: usize
                             }
                         }
                     }
+                }
+            }
+        }
+    }
+}
+
+/// [`im2col_rows`] of a strided convolution with a kernel of 4 or more taps: each input plane
+/// is first split into its `stride x stride` phase planes (rows `s*i + py`, columns `s*j + px`;
+/// one pass over the plane, into `phases`, `H * W` elements), so that every im2col row is a
+/// contiguous copy from one phase plane instead of a strided gather.
+fn im2col_rows_phased<T: Elem>(
+    g: &ConvGeom,
+    x: &[T],
+    oy0: usize,
+    oy1: usize,
+    col: &mut [T],
+    phases: &mut [T],
+) {
+    let zero = T::from_f64(0.0);
+    let (s, wo, hw) = (g.stride, g.w_out, g.h * g.w);
+    let n = (oy1 - oy0) * wo;
+    // Length of the phase starting at `p` of an axis of `len` elements.
+    let dim = |len: usize, p: usize| if p < len { (len - p).div_ceil(s) } else { 0 };
+    // Phase and first phase index of kernel tap `k`: input `s*o + k - pad = s*(o + i0) + p`.
+    let split = |k: usize| {
+        let off = k as isize - g.pad as isize;
+        let p = off.rem_euclid(s as isize);
+        (p as usize, (off - p) / s as isize)
+    };
+    let mut offsets = vec![0usize; s * s];
+    let mut rows = col.chunks_exact_mut(n);
+    for plane in x.chunks_exact(hw).take(g.c_in) {
+        let mut o = 0;
+        for py in 0..s {
+            for px in 0..s {
+                offsets[py * s + px] = o;
+                let (hp, wp) = (dim(g.h, py), dim(g.w, px));
+                for i in 0..hp {
+                    let srow = &plane[(s * i + py) * g.w..(s * i + py + 1) * g.w];
+                    for (d, v) in phases[o + i * wp..o + (i + 1) * wp]
+                        .iter_mut()
+                        .zip(srow[px..].iter().step_by(s))
+                    {
+                        *d = *v;
+                    }
+                }
+                o += hp * wp;
+            }
+        }
+        for ki in 0..g.kh {
+            let (py, i0) = split(ki);
+            let hp = dim(g.h, py) as isize;
+            for kj in 0..g.kw {
+                let (px, j0) = split(kj);
+                let wp = dim(g.w, px);
+                let base = offsets[py * s + px];
+                let hi = ((wp as isize - j0).max(0) as usize).min(wo);
+                let lo = ((-j0).max(0) as usize).min(hi);
+                let Some(dst) = rows.next() else { return };
+                for (oy, drow) in (oy0..oy1).zip(dst.chunks_exact_mut(wo)) {
+                    let i = oy as isize + i0;
+                    if i < 0 || i >= hp {
+                        drow.fill(zero);
+                        continue;
+                    }
+                    let prow = &phases[base + i as usize * wp..base + (i as usize + 1) * wp];
+                    drow[..lo].fill(zero);
+                    drow[hi..].fill(zero);
+                    let js = (lo as isize + j0) as usize;
+                    drow[lo..hi].copy_from_slice(&prow[js..js + (hi - lo)]);
                 }
             }
         }
@@ -986,6 +1062,10 @@ mod tests {
             (9, 4, 7, 2, 3),
             (3, 3, 1, 2, 0),
             (4, 5, 3, 3, 2),
+            (8, 9, 2, 2, 0),
+            (6, 7, 4, 2, 1),
+            (7, 5, 5, 3, 2),
+            (2, 3, 7, 2, 3),
         ] {
             let g = ConvGeom::new(&[1, 2, h, w], &[3, 2, k, k], s, p).unwrap();
             let x: Vec<f32> = (0..g.x_len()).map(|i| (i as f32 * 0.77).sin()).collect();
