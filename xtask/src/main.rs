@@ -11,6 +11,7 @@ mod eval;
 mod split;
 mod synth;
 mod train;
+mod train_cnn;
 
 /// binpose project tasks.
 #[derive(Parser)]

@@ -30,6 +30,15 @@ pub enum Preset {
     Paper,
 }
 
+/// Which method `cargo xtask train` trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    /// The LeTR 3D line-segment detector (the paper's method).
+    Letr,
+    /// The direct-regression CNN baseline of Gajdosech et al. 2022.
+    Cnn,
+}
+
 /// Arguments of `cargo xtask train`.
 ///
 /// Runs the paper's staged schedule: stage 1 the coarse model, stage 2 the fine model on the
@@ -41,6 +50,11 @@ pub enum Preset {
 /// (train_log.jsonl) and the learning curves (curves.png).
 #[derive(clap::Args)]
 pub struct TrainArgs {
+    /// Which method to train: the LeTR 3D detector or the 2022 CNN baseline (binpose-cnn;
+    /// it uses --preset, --out, --resume, --dataset/--lines-dir, --dataset-fraction,
+    /// --no-synth, --epochs (one value), --samples-per-epoch, --batch-size, --seed, --pose-scans).
+    #[arg(long, value_enum, default_value_t = Method::Letr)]
+    pub method: Method,
     /// Preset of network and schedule.
     #[arg(long, value_enum, default_value_t = Preset::Cpu)]
     pub preset: Preset,
@@ -321,6 +335,9 @@ fn config(args: &TrainArgs) -> Result<TrainConfig> {
 
 /// Runs `cargo xtask train`.
 pub fn run(args: TrainArgs) -> Result<()> {
+    if args.method == Method::Cnn {
+        return crate::train_cnn::run(&args);
+    }
     let cfg = config(&args)?;
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&cfg)?);
