@@ -85,22 +85,31 @@ impl MaxPool {
         let g = PoolGeom::new(l.dims(), self.k, self.s, self.p)?;
         let x = cpu_slice::<T>(st, l, "max_pool2d")?;
         let mut y = vec![T::from_f64(0.0); g.planes * g.h_out * g.w_out];
+        // Separable: the column-wise maximum of a window's rows, then the maximum along the
+        // row (the same set of values, so the same maximum; any NaN wins either way).
         let pool_plane = |(plane, out): (&[T], &mut [T])| {
-            for oy in 0..g.h_out {
+            let mut colmax = vec![T::from_f64(f64::NEG_INFINITY); g.w];
+            for (oy, orow) in out.chunks_exact_mut(g.w_out).enumerate() {
                 let y0 = (oy * g.s).saturating_sub(g.p);
                 let y1 = (oy * g.s + g.k - g.p).min(g.h);
-                for ox in 0..g.w_out {
+                colmax.fill(T::from_f64(f64::NEG_INFINITY));
+                for row in plane[y0 * g.w..y1 * g.w].chunks_exact(g.w) {
+                    for (m, &v) in colmax.iter_mut().zip(row) {
+                        if v > *m || is_nan(v) {
+                            *m = v;
+                        }
+                    }
+                }
+                for (ox, o) in orow.iter_mut().enumerate() {
                     let x0 = (ox * g.s).saturating_sub(g.p);
                     let x1 = (ox * g.s + g.k - g.p).min(g.w);
                     let mut m = T::from_f64(f64::NEG_INFINITY);
-                    for row in plane[y0 * g.w..y1 * g.w].chunks_exact(g.w) {
-                        for &v in &row[x0..x1] {
-                            if v > m || is_nan(v) {
-                                m = v;
-                            }
+                    for &v in &colmax[x0..x1] {
+                        if v > m || is_nan(v) {
+                            m = v;
                         }
                     }
-                    out[oy * g.w_out + ox] = m;
+                    *o = m;
                 }
             }
         };
