@@ -800,31 +800,50 @@ fn check_pose(pose: &Pose) -> Result<(), GeomError> {
     }
 }
 
-/// Refine one hypothesis coarse to fine.
-fn run_hypothesis(
+/// Refine one hypothesis on the coarse points (the shrinking bands).
+fn run_coarse(
     coarse: &[[f32; 3]],
-    fine: &[[f32; 3]],
     start: &Pose,
     geo: &Geometry,
     cfg: &RefineConfig,
 ) -> Result<Pose, GeomError> {
     let mut rng = SplitMix(cfg.seed);
     let mut pose = *start;
-    let fallback = [60.0, 35.0, 20.0, 12.0];
-    let bands: &[f64] = if cfg.bands_mm.is_empty() {
-        &fallback
-    } else {
-        &cfg.bands_mm
-    };
-    for (i, &band) in bands.iter().enumerate() {
+    for (i, &band) in bands_of(cfg).iter().enumerate() {
         pose = step(coarse, &pose, geo, band, i == 0, cfg, &mut rng)?;
     }
-    let last = bands.last().copied().unwrap_or(12.0);
+    Ok(pose)
+}
+
+/// The last band twice on the full-resolution points.
+fn run_fine(
+    fine: &[[f32; 3]],
+    start: &Pose,
+    geo: &Geometry,
+    cfg: &RefineConfig,
+) -> Result<Pose, GeomError> {
+    // The fine steps never search (only the first coarse step does), so the sampler's state
+    // does not matter here; a fresh one keeps the result independent of the coarse history.
+    let mut rng = SplitMix(cfg.seed);
+    let last = bands_of(cfg).last().copied().unwrap_or(12.0);
+    let mut pose = *start;
     for _ in 0..2 {
         pose = step(fine, &pose, geo, last, false, cfg, &mut rng)?;
     }
     Ok(pose)
 }
+
+fn bands_of(cfg: &RefineConfig) -> &[f64] {
+    const FALLBACK: [f64; 4] = [60.0, 35.0, 20.0, 12.0];
+    if cfg.bands_mm.is_empty() {
+        &FALLBACK
+    } else {
+        &cfg.bands_mm
+    }
+}
+
+/// Offset hypotheses of a round that get the fine steps (the best by their coarse score).
+const OFFSETS_FINISHED: usize = 3;
 
 /// Starts around `centre`: shifts along the bin's x and y axes, yaw and tilts each way.
 fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig) -> Vec<Pose> {
@@ -895,31 +914,39 @@ pub fn refine_pose(
     let mut best: Option<(usize, Pose, FitQuality)> = None;
     let mut results: Vec<(usize, Pose, FitQuality)> = Vec::new();
     let mut last_err = None;
-    let mut try_one =
-        |k: usize, h: &Pose, best: &mut Option<(usize, Pose, FitQuality)>| match run_hypothesis(
-            &coarse, &fine, h, &geo, cfg,
-        ) {
-            Ok(pose) => {
-                // A refinement, not a search: a result far from the start is another object.
-                if (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm {
-                    return;
-                }
+    let far_off =
+        |pose: &Pose| (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm;
+    // Fine steps and the fine score of a coarse result; kept unless it went too far (a
+    // refinement, not a search: a result far from the start is another object).
+    let mut finish = |k: usize,
+                      coarse_pose: &Pose,
+                      best: &mut Option<(usize, Pose, FitQuality)>| {
+        match run_fine(&fine, coarse_pose, &geo, cfg) {
+            Ok(pose) if !far_off(&pose) => {
                 let fit = score_geo(&fine, &pose, &geo, cfg);
                 results.push((k, pose, fit));
                 if best.as_ref().is_none_or(|b| fit.score > b.2.score) {
                     *best = Some((k, pose, fit));
                 }
             }
+            Ok(_) => {}
             Err(e) => last_err = Some(e),
-        };
+        }
+    };
+    let mut coarse_err = None;
     for (k, h) in hypotheses.iter().enumerate() {
-        try_one(k, h, &mut best);
+        match run_coarse(&coarse, h, &geo, cfg) {
+            Ok(p) => finish(k, &p, &mut best),
+            Err(e) => coarse_err = Some(e),
+        }
     }
     let is_weak = |b: &Option<(usize, Pose, FitQuality)>| {
         b.as_ref()
             .is_none_or(|b| b.2.coverage < cfg.min_coverage || b.2.score < cfg.min_score)
     };
-    // Weak fits: offsets around the start, then around the best pose so far.
+    // Weak fits: offsets around the start, then around the best pose so far. Each offset is
+    // refined on the coarse points and scored there; only the best few of a round get the
+    // fine steps (they cost most of a hypothesis on a full-resolution scan).
     let mut next = hypotheses.len();
     for round in 0..2 {
         if !is_weak(&best) {
@@ -929,11 +956,24 @@ pub fn refine_pose(
             (1, Some(b)) => b.1,
             _ => *initial,
         };
-        let offsets = offset_hypotheses(&centre, cfg);
-        for h in &offsets {
-            try_one(next, h, &mut best);
+        let mut ranked: Vec<(usize, Pose, f64)> = Vec::new();
+        for h in &offset_hypotheses(&centre, cfg) {
+            match run_coarse(&coarse, h, &geo, cfg) {
+                Ok(p) if !far_off(&p) => {
+                    ranked.push((next, p, score_geo(&coarse, &p, &geo, cfg).score));
+                }
+                Ok(_) => {}
+                Err(e) => coarse_err = Some(e),
+            }
             next += 1;
         }
+        ranked.sort_by(|a, b| b.2.total_cmp(&a.2));
+        for (k, p, _) in ranked.iter().take(OFFSETS_FINISHED) {
+            finish(*k, p, &mut best);
+        }
+    }
+    if last_err.is_none() {
+        last_err = coarse_err;
     }
     // A result turned far from the start (more than `far_turn_deg`, the 180 degree twin
     // counting as the same) must beat the start and the near results by a wide margin: on a
