@@ -276,16 +276,47 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         );
     }
     let cfg = RefineConfig::default();
-    let mut best: Option<binpose_geom::refine::Refinement> = None;
+    // Pass 1: every start refined without the wide search of weak fits. Pass 2, only when the
+    // best of those is weak: the full refinement (with the wide search) of each start in turn,
+    // the given ones first, until one fits well. Most scans stop after pass 1, which keeps the
+    // solver at tens of milliseconds.
+    let quick = RefineConfig {
+        min_coverage: 0.0,
+        min_score: 0.0,
+        ..cfg.clone()
+    };
+    let is_weak = |r: &binpose_geom::refine::Refinement| {
+        r.fit.coverage < cfg.min_coverage || r.fit.score < cfg.min_score
+    };
+    let mut results: Vec<Option<binpose_geom::refine::Refinement>> = Vec::new();
     let mut last_err = None;
     for start in &starts {
-        match refine_pose(cloud.points(), start, &bin, &cfg) {
-            Ok(r) => {
-                if best.as_ref().is_none_or(|b| r.fit.score > b.fit.score) {
-                    best = Some(r);
-                }
+        match refine_pose(cloud.points(), start, &bin, &quick) {
+            Ok(r) => results.push(Some(r)),
+            Err(e) => {
+                last_err = Some(e);
+                results.push(None);
             }
-            Err(e) => last_err = Some(e),
+        }
+    }
+    let mut best = pick_refinement(&results);
+    if best.as_ref().is_none_or(is_weak) {
+        for (k, start) in starts.iter().enumerate() {
+            match refine_pose(cloud.points(), start, &bin, &cfg) {
+                Ok(r) => {
+                    let better = results[k]
+                        .as_ref()
+                        .is_none_or(|q| r.fit.score > q.fit.score);
+                    if better {
+                        results[k] = Some(r);
+                    }
+                }
+                Err(e) => last_err = Some(e),
+            }
+            best = pick_refinement(&results);
+            if best.as_ref().is_some_and(|b| !is_weak(b)) {
+                break;
+            }
         }
     }
     let Some(r) = best else {
@@ -306,6 +337,17 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         residual_mm: r.fit.inlier_rms_mm,
         note,
     })
+}
+
+/// The refinement with the highest fit score.
+fn pick_refinement(
+    results: &[Option<binpose_geom::refine::Refinement>],
+) -> Option<binpose_geom::refine::Refinement> {
+    results
+        .iter()
+        .flatten()
+        .max_by(|a, b| a.fit.score.total_cmp(&b.fit.score))
+        .copied()
 }
 
 /// RMS distance (mm) of the segments' endpoints to the posed bin's top rectangle outline (or,
