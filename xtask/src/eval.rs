@@ -1,17 +1,29 @@
-//! `cargo xtask eval`: the trained model on a dataset split, both pose solvers side by side.
+//! `cargo xtask eval`: a method on a dataset split: the trained detector with its pose solvers
+//! side by side, or one of the baselines (the 2022 CNN, the classical RANSAC fit).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use bin_cloud::{Dataset, Split};
 use binpose::evaluate::{
-    draw_comparison, evaluate, markdown_scene_table, markdown_table, report, scans_csv,
-    worst_and_median, write_cdf_plots, SolverOutcome,
+    draw_comparison, evaluate, markdown_scene_table, markdown_table, method_csv, method_report,
+    report, scans_csv, worst_and_median, write_cdf_plots, write_method_cdf_plots, SolverOutcome,
 };
 use binpose::model::default_model_dir;
 use binpose::pipeline::{Estimator, SolverKind};
 
 use crate::defaults::{ensure_default_dataset, DEFAULT_DATASET_DIR};
+
+/// Which method to evaluate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodChoice {
+    /// The LeTR 3D detector (`--model`) with the pose solver(s) of `--solver`.
+    Letr,
+    /// The direct-regression CNN baseline of Gajdosech et al. 2022 (`--cnn-model`).
+    Cnn,
+    /// The classical baseline: RANSAC rim plane and a rectangle of the known bin size.
+    Classic,
+}
 
 /// Which solvers to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -30,9 +42,12 @@ pub enum SolverChoice {
 
 /// Arguments of `cargo xtask eval`.
 ///
-/// Runs detection and pose estimation on every scan of a split and prints the pose-metrics
-/// table (mean, median, std, max of e_TE in cm and e_RE in degrees, threshold fractions),
-/// overall and per scene. Writes the JSON report, a per-scan CSV, error CDFs and pictures of
+/// Runs a method on every scan of a split and prints the pose-metrics table (mean, median,
+/// std, max of e_TE in cm and e_RE in degrees, threshold fractions), overall and per scene.
+/// `--method letr` (default) runs the detector and the pose solvers of `--solver`; `--method
+/// cnn` the CNN baseline, `--method classic` the classical baseline (both also refined on the
+/// scan with `--refine`). The baselines and the refinement get the bin's dimensions from the
+/// dataset, never its pose. Writes the JSON report, a per-scan CSV, error CDFs and pictures of
 /// the worst and the median scan to the output folder. Scans that cannot be processed are
 /// failures with their reason, counted and never averaged into the errors.
 #[derive(clap::Args)]
@@ -47,10 +62,19 @@ pub struct EvalArgs {
     /// Folder of the bin_NNN.txt line annotations (with --dataset).
     #[arg(long)]
     pub lines_dir: Option<PathBuf>,
+    /// Method to evaluate.
+    #[arg(long, value_enum, default_value_t = MethodChoice::Letr)]
+    pub method: MethodChoice,
     /// Model bundle (default: the shipped model, fixtures/models/letr3d-cpu).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Pose solver(s).
+    /// CNN baseline bundle for `--method cnn` (default: fixtures/models/cnn-cpu).
+    #[arg(long)]
+    pub cnn_model: Option<PathBuf>,
+    /// With `--method cnn|classic`: also the baseline's pose refined on the scan.
+    #[arg(long)]
+    pub refine: bool,
+    /// Pose solver(s) of `--method letr`.
     #[arg(long, value_enum, default_value_t = SolverChoice::All)]
     pub solver: SolverChoice,
     /// Where to write the JSON report (default: OUT/report.json).
@@ -61,7 +85,7 @@ pub struct EvalArgs {
     pub out: Option<PathBuf>,
 }
 
-fn split_of(name: &str) -> Split {
+pub(crate) fn split_of(name: &str) -> Split {
     match name {
         "train" => Split::Train,
         "val" => Split::Val,
@@ -87,6 +111,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
             lines.display()
         )
     })?;
+    if args.method != MethodChoice::Letr {
+        return run_baseline(&args, &dataset, split, &json);
+    }
     let model_path = args.model.clone().unwrap_or_else(default_model_dir);
     let mut est = Estimator::load(&model_path)?;
     let solvers: Vec<SolverKind> = match args.solver {
@@ -190,7 +217,64 @@ pub fn run(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_file(path: &Path, text: &str) -> Result<()> {
+/// `--method cnn|classic`: the baseline (and its refined variant), report, CSV and CDFs.
+fn run_baseline(args: &EvalArgs, dataset: &Dataset, split: Split, json: &Path) -> Result<()> {
+    let n = dataset.len(split);
+    if n == 0 {
+        anyhow::bail!("{}: the {} split is empty", json.display(), args.split);
+    }
+    let out_dir = args.out.clone().unwrap_or_else(|| {
+        let name = match args.method {
+            MethodChoice::Cnn => "cnn",
+            _ => "classic",
+        };
+        crate::repo_root()
+            .join("target/eval")
+            .join(format!("{}-{name}", args.split))
+    });
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let (model, runs) = match args.method {
+        MethodChoice::Cnn => {
+            let (dir, est) = crate::methods::load_cnn(args.cnn_model.as_deref())?;
+            (
+                dir.display().to_string(),
+                crate::methods::cnn_runs(&est, dataset, split, args.refine),
+            )
+        }
+        _ => (
+            "none (classical)".to_string(),
+            crate::methods::classic_runs(dataset, split, args.refine),
+        ),
+    };
+    let rep = method_report(&runs, split, &model, &json.display().to_string());
+    println!("{} split: {} scans, model {model}\n", args.split, rep.n);
+    println!("{}", markdown_table(&rep));
+    println!("per scene (mean):\n\n{}", markdown_scene_table(&rep));
+    for run in &runs {
+        if let Some(ms) = run.median_ms() {
+            println!("{}: median time per scan {ms:.1} ms", run.name);
+        }
+    }
+    let report_path = args
+        .report
+        .clone()
+        .unwrap_or_else(|| out_dir.join("report.json"));
+    write_file(&report_path, &serde_json::to_string_pretty(&rep)?)?;
+    write_file(&out_dir.join("scans.csv"), &method_csv(&runs))?;
+    write_file(
+        &out_dir.join("summary.md"),
+        &format!("{}\n{}", markdown_table(&rep), markdown_scene_table(&rep)),
+    )?;
+    write_method_cdf_plots(&runs, &out_dir, "cdf")?;
+    println!(
+        "\nreport {}\nper-scan CSV and CDFs in {}",
+        report_path.display(),
+        out_dir.display()
+    );
+    Ok(())
+}
+
+pub(crate) fn write_file(path: &Path, text: &str) -> Result<()> {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))

@@ -6,8 +6,10 @@
 use clap::{Parser, Subcommand};
 
 mod bench_torch;
+mod compare;
 mod defaults;
 mod eval;
+mod methods;
 mod split;
 mod synth;
 mod train;
@@ -31,6 +33,9 @@ enum Command {
     Train(train::TrainArgs),
     /// Evaluate a model on a dataset split (both pose solvers, report, CSV, pictures).
     Eval(eval::EvalArgs),
+    /// Every method (LeTR 3D with each solver, the CNN and classical baselines) on one split:
+    /// writes docs/results.md.
+    Compare(compare::CompareArgs),
     /// Time candle against PyTorch on the same network (benches/torch/letr_bench.py), interleaved.
     BenchTorch(bench_torch::BenchTorchArgs),
 }
@@ -50,6 +55,7 @@ fn main() -> anyhow::Result<()> {
         Command::Split(args) => split::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Train(args) => train::run(args),
+        Command::Compare(args) => compare::run(args),
         Command::BenchTorch(args) => bench_torch::run(args),
     }
 }
