@@ -687,11 +687,8 @@ pub fn method_report(runs: &[MethodRun], split: Split, model: &str, dataset: &st
         names.sort_unstable();
         names.dedup();
         for scene in names {
-            let per: Vec<pose_metrics::ScanRecord> = recs
-                .iter()
-                .filter(|r| r.scene == scene)
-                .cloned()
-                .collect();
+            let per: Vec<pose_metrics::ScanRecord> =
+                recs.iter().filter(|r| r.scene == scene).cloned().collect();
             scenes
                 .entry(scene.to_string())
                 .or_default()
