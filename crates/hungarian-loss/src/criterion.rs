@@ -106,6 +106,21 @@ impl LossBreakdown {
     }
 }
 
+/// Factors of one shard's loss terms in the whole batch's loss (see
+/// [`SetCriterion::shard_scale`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ShardScale {
+    /// Factor of the classification terms.
+    pub ce: f64,
+    /// Factor of the L1 line terms.
+    pub line: f64,
+}
+
+impl ShardScale {
+    /// The whole batch (no scaling).
+    pub const WHOLE: ShardScale = ShardScale { ce: 1.0, line: 1.0 };
+}
+
 /// Matching plus losses: the reference's `SetCriterion` with its `weight_dict`.
 #[derive(Debug, Clone)]
 pub struct SetCriterion {
@@ -171,6 +186,45 @@ impl SetCriterion {
         outputs: &[(Tensor, Tensor)],
         targets: &[Target],
     ) -> Result<LossBreakdown> {
+        self.compute_shard(outputs, targets, ShardScale::WHOLE)
+    }
+
+    /// How the losses of `shard` (a contiguous part of `batch`, `queries` predictions per
+    /// image) scale into the loss of the whole batch: the cross-entropy by the shard's share
+    /// of the class weights (every target is matched when there are enough queries, the rest
+    /// weigh `eos_coef`; the focal variant is a plain mean over the queries, so by its share of
+    /// the images), the L1 term by its share of the targets. The shards' scaled losses then sum
+    /// to the batch's loss, and their gradients to its gradient.
+    pub fn shard_scale(&self, shard: &[Target], batch: &[Target], queries: usize) -> ShardScale {
+        let class_weights = |t: &[Target]| -> f64 {
+            t.iter()
+                .map(|x| {
+                    let matched = x.len().min(queries);
+                    matched as f64 + self.config.eos_coef * (queries - matched) as f64
+                })
+                .sum()
+        };
+        let ratio = |a: f64, b: f64| if b > 0.0 { a / b } else { 0.0 };
+        let ce = if self.config.focal {
+            ratio(shard.len() as f64, batch.len() as f64)
+        } else {
+            ratio(class_weights(shard), class_weights(batch))
+        };
+        ShardScale {
+            ce,
+            line: num_targets_normaliser(shard) / num_targets_normaliser(batch),
+        }
+    }
+
+    /// [`SetCriterion::compute`] on one shard of a batch, every term (and the total) scaled
+    /// by `scale` (from [`SetCriterion::shard_scale`]) so that the shards' results sum to the
+    /// whole batch's; `LossTerm::value`s are scaled too.
+    pub fn compute_shard(
+        &self,
+        outputs: &[(Tensor, Tensor)],
+        targets: &[Target],
+        scale: ShardScale,
+    ) -> Result<LossBreakdown> {
         let layers = match (outputs, self.config.aux_loss) {
             ([], _) => return Err(Error::NoOutputs),
             (all, true) => all,
@@ -194,6 +248,16 @@ impl SetCriterion {
                 loss_labels(logits, &matches, self.config.eos_coef)?
             };
             let line = loss_lines(lines, targets, &matches, num_targets)?;
+            let ce = if scale.ce == 1.0 {
+                ce
+            } else {
+                ce.affine(scale.ce, 0.0)?
+            };
+            let line = if scale.line == 1.0 {
+                line
+            } else {
+                line.affine(scale.line, 0.0)?
+            };
             for (term, value) in TERMS.iter().zip([ce, line]) {
                 let weight = self.term_weight(term);
                 let name = if layer == 0 {
@@ -316,5 +380,93 @@ mod tests {
         assert_eq!(cfg.eos_coef, 0.1);
         assert_eq!(cfg.set_cost_class, 1.0);
         assert!(cfg.aux_loss);
+    }
+
+    /// Shards of unequal target counts (0, 1, 3 lines), focal and plain: the scaled shard
+    /// losses sum to the batch's loss and their gradients to its gradient.
+    #[test]
+    fn scaled_shards_sum_to_the_whole_batch() {
+        let targets = vec![
+            Target::new(vec![[0.2; 6]]),
+            Target::new(vec![]),
+            Target::new(vec![[0.1; 6], [0.7; 6], [0.4, 0.3, 0.2, 0.9, 0.8, 0.1]]),
+            Target::new(vec![[0.5; 6]; 2]),
+        ];
+        for focal in [false, true] {
+            let c = SetCriterion::new(LossConfig {
+                focal,
+                ..LossConfig::default()
+            })
+            .unwrap();
+            let (lg, ln) = layer(0.3, 4, 5);
+            let (lg, ln) = (
+                candle_core::Var::from_tensor(&lg).unwrap(),
+                candle_core::Var::from_tensor(&ln).unwrap(),
+            );
+            let whole = c
+                .compute(
+                    &[(lg.as_tensor().clone(), ln.as_tensor().clone())],
+                    &targets,
+                )
+                .unwrap();
+            let gw = whole.total.backward().unwrap();
+            let mut total = 0f64;
+            let mut g_lg = vec![0f32; 4 * 5 * 2];
+            let mut g_ln = vec![0f32; 4 * 5 * 6];
+            for r in [0..1usize, 1..3, 3..4] {
+                let part = (
+                    lg.as_tensor().narrow(0, r.start, r.len()).unwrap(),
+                    ln.as_tensor().narrow(0, r.start, r.len()).unwrap(),
+                );
+                let scale = c.shard_scale(&targets[r.clone()], &targets, 5);
+                let out = c
+                    .compute_shard(&[part], &targets[r.clone()], scale)
+                    .unwrap();
+                total += f64::from(out.total_value);
+                let g = out.total.backward().unwrap();
+                let a = g
+                    .get(lg.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let b = g
+                    .get(ln.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                for (s, v) in g_lg.iter_mut().zip(a) {
+                    *s += v;
+                }
+                for (s, v) in g_ln.iter_mut().zip(b) {
+                    *s += v;
+                }
+            }
+            assert!(
+                (total - f64::from(whole.total_value)).abs() < 1e-5,
+                "focal {focal}: {total} vs {}",
+                whole.total_value
+            );
+            let w_lg = gw
+                .get(lg.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let w_ln = gw
+                .get(ln.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            for (a, b) in w_lg.iter().zip(&g_lg).chain(w_ln.iter().zip(&g_ln)) {
+                assert!((a - b).abs() < 1e-5, "focal {focal}: {a} vs {b}");
+            }
+        }
     }
 }

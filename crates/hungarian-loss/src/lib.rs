@@ -20,7 +20,7 @@ pub mod matcher;
 pub mod target;
 
 pub use assignment::{linear_sum_assignment, CostMatrix};
-pub use criterion::{LossBreakdown, LossConfig, LossTerm, SetCriterion};
+pub use criterion::{LossBreakdown, LossConfig, LossTerm, SetCriterion, ShardScale};
 pub use error::{Error, Result};
 pub use loss::{loss_labels, loss_labels_focal, loss_lines, num_targets_normaliser};
 pub use matcher::{HungarianMatcher, Matching};
