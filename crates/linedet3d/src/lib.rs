@@ -25,6 +25,7 @@ pub mod infer;
 pub mod letr;
 pub mod letr_stack;
 pub mod nn;
+pub mod parallel;
 pub mod position;
 pub mod transformer;
 

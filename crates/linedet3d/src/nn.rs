@@ -148,19 +148,44 @@ impl DropoutRng {
         Ok(())
     }
 
+    /// Runs `f` with every dropout mask drawn on this thread (by any model) from a generator
+    /// seeded with `seed` instead of the model's shared one; the previous stream is restored
+    /// afterwards, so streams nest. Shards of a batch that run at the same time
+    /// ([`crate::parallel::sharded_backward`]) each take their own stream and stay
+    /// reproducible whatever order their masks are drawn in.
+    pub fn with_stream<R>(seed: u64, f: impl FnOnce() -> R) -> R {
+        let previous = STREAM.with(|s| s.replace(Some(ChaCha8Rng::seed_from_u64(seed))));
+        let out = f();
+        STREAM.with(|s| s.replace(previous));
+        out
+    }
+
     /// A mask of `x`'s shape holding 0 with probability `p` and `1 / (1 - p)` otherwise.
     fn mask_like(&self, x: &Tensor, p: f32) -> Result<Tensor> {
         let n = x.elem_count();
         let keep = 1.0 / (1.0 - p);
-        let mut rng = self
-            .0
-            .lock()
-            .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
-        let values: Vec<f32> = (0..n)
-            .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
-            .collect();
+        let draw = |rng: &mut ChaCha8Rng| -> Vec<f32> {
+            (0..n)
+                .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+                .collect()
+        };
+        let values = match STREAM.with(|s| s.borrow_mut().as_mut().map(draw)) {
+            Some(v) => v,
+            None => {
+                let mut rng = self
+                    .0
+                    .lock()
+                    .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
+                draw(&mut rng)
+            }
+        };
         Ok(Tensor::from_vec(values, x.shape(), x.device())?.to_dtype(x.dtype())?)
     }
+}
+
+thread_local! {
+    /// The stream of [`DropoutRng::with_stream`] on this thread, if one is active.
+    static STREAM: std::cell::RefCell<Option<ChaCha8Rng>> = const { std::cell::RefCell::new(None) };
 }
 
 impl Default for DropoutRng {

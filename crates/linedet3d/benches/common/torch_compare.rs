@@ -7,6 +7,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use hungarian_loss::{LossConfig, SetCriterion, Target};
+use linedet3d::parallel::sharded_backward;
 use linedet3d::{param_groups, Detector, DropoutRng, LetrConfig, LetrOutput};
 
 /// Gradient-norm clip of the training loop (the reference's `clip_max_norm`).
@@ -19,6 +20,7 @@ struct TrainCase {
     criterion: SetCriterion,
     x: Tensor,
     targets: Vec<Target>,
+    queries: usize,
 }
 
 enum Case {
@@ -100,6 +102,7 @@ fn build(name: &str) -> Case {
         criterion: SetCriterion::new(LossConfig::default()).unwrap(),
         x,
         targets,
+        queries: cfg.num_queries,
     }))
 }
 
@@ -115,12 +118,34 @@ fn step(case: &mut Case) -> Vec<(&'static str, f64)> {
             vec![("infer", t.elapsed().as_secs_f64() * 1e3)]
         }
         Case::Train(c) => {
+            // The batch split into one shard per rayon thread, each shard's forward, loss
+            // and backward on its own worker (linedet3d::parallel); forward and loss are
+            // inside the timed backward phase then, reported as `sharded`.
+            let shards = std::env::var("BINPOSE_SHARDS")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or_else(rayon::current_num_threads);
             let t0 = Instant::now();
-            let out = c.model.forward(&c.x, true).unwrap();
-            let t1 = Instant::now();
-            let loss = c.criterion.compute(&outputs(&out), &c.targets).unwrap();
-            let t2 = Instant::now();
-            let mut grads = loss.total.backward().unwrap();
+            let (mut grads, t1, t2) = if shards > 1 {
+                let q = c.queries;
+                let (g, _) = sharded_backward(&c.x, shards, &c.vars, |xs, r| {
+                    let out = c.model.forward(xs, true)?;
+                    let scale = c.criterion.shard_scale(&c.targets[r.clone()], &c.targets, q);
+                    let loss = c
+                        .criterion
+                        .compute_shard(&outputs(&out), &c.targets[r], scale)
+                        .map_err(|e| linedet3d::LinedetError::Config(e.to_string()))?;
+                    Ok((loss.total, ()))
+                })
+                .unwrap();
+                (g, t0, t0)
+            } else {
+                let out = c.model.forward(&c.x, true).unwrap();
+                let t1 = Instant::now();
+                let loss = c.criterion.compute(&outputs(&out), &c.targets).unwrap();
+                let t2 = Instant::now();
+                (loss.total.backward().unwrap(), t1, t2)
+            };
             let t3 = Instant::now();
             let mut sq = 0f64;
             for v in &c.vars {
