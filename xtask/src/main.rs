@@ -49,6 +49,7 @@ pub(crate) fn repo_root() -> std::path::PathBuf {
 }
 
 fn main() -> anyhow::Result<()> {
+    linedet3d::parallel::configure_threads();
     let cli = Cli::parse();
     match cli.command {
         Command::Synth(args) => synth::run(args),

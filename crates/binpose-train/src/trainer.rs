@@ -432,6 +432,7 @@ impl Trainer {
         if let Some(ck) = &resumed {
             opt.load_state(&ck.optimizer)?;
         }
+        let train_vars: Vec<candle_core::Var> = opt.vars().map(|(_, v)| v.clone()).collect();
 
         let samples_per_epoch = if cfg.data.samples_per_epoch == 0 {
             self.dataset_len
@@ -479,14 +480,29 @@ impl Trainer {
             let mut last_factor = 1.0;
             for (step, batch) in batches.into_iter().enumerate() {
                 let batch = batch?;
-                dropout.reseed(derive_seed(
+                let step_seed = derive_seed(
                     cfg.seed,
                     &[purpose::DROPOUT, stage_key, epoch as u64, step as u64],
-                ))?;
+                );
                 let x = batch.input_tensor(&device)?;
-                let out = detector.forward(&x, true)?;
-                let outputs = layer_outputs(&out);
-                let losses = criterion.compute(&outputs, &batch.targets)?;
+                let shards = rayon::current_num_threads().min(batch.batch).max(1);
+                let (grads, losses) = if shards == 1 {
+                    dropout.reseed(step_seed)?;
+                    let out = detector.forward(&x, true)?;
+                    let losses = criterion.compute(&layer_outputs(&out), &batch.targets)?;
+                    (losses.total.backward()?, losses)
+                } else {
+                    sharded_step(
+                        &detector,
+                        &criterion,
+                        &x,
+                        &batch.targets,
+                        shards,
+                        &train_vars,
+                        net_cfg.num_queries,
+                        step_seed,
+                    )?
+                };
                 if !losses.total_value.is_finite() {
                     return Err(TrainError::NonFiniteLoss {
                         stage: stage.stage,
@@ -495,7 +511,6 @@ impl Trainer {
                         value: losses.total_value,
                     });
                 }
-                let grads = losses.total.backward()?;
                 let global_step = epoch * steps_per_epoch + step;
                 last_factor = stage.schedule.factor(epoch, global_step, total_steps);
                 let stats = opt.step(&grads, last_factor, clip)?;
@@ -628,6 +643,59 @@ pub fn train(
 }
 
 /// The criterion's input: the last decoder layer first, then the auxiliary layers in order.
+/// One step's gradients with the batch split into `shards` that run forward, loss and
+/// backward at the same time (`linedet3d::parallel`): each shard's loss is scaled to its share
+/// of the batch's loss, so the summed gradients are the batch's (up to rounding); each shard
+/// draws its dropout masks from its own stream seeded from `step_seed` and its first index, so
+/// the step is reproducible for a thread count. Returns the gradients and the batch's loss
+/// terms (the shards' scaled terms summed).
+#[allow(clippy::too_many_arguments)]
+fn sharded_step(
+    detector: &Detector,
+    criterion: &SetCriterion,
+    x: &Tensor,
+    targets: &[hungarian_loss::Target],
+    shards: usize,
+    vars: &[candle_core::Var],
+    queries: usize,
+    step_seed: u64,
+) -> Result<(
+    candle_core::backprop::GradStore,
+    hungarian_loss::LossBreakdown,
+)> {
+    let (grads, parts) = linedet3d::parallel::sharded_backward(x, shards, vars, |xs, r| {
+        let seed = derive_seed(step_seed, &[r.start as u64]);
+        DropoutRng::with_stream(seed, || {
+            let out = detector.forward(xs, true)?;
+            let shard = targets.get(r.clone()).unwrap_or(&[]);
+            let scale = criterion.shard_scale(shard, targets, queries);
+            let loss = criterion
+                .compute_shard(&layer_outputs(&out), shard, scale)
+                .map_err(|e| linedet3d::LinedetError::Config(format!("loss: {e}")))?;
+            Ok((loss.total.clone(), loss))
+        })
+    })?;
+    let mut merged: Option<hungarian_loss::LossBreakdown> = None;
+    for part in parts {
+        merged = Some(match merged {
+            None => part,
+            Some(mut m) => {
+                m.total_value += part.total_value;
+                for (t, p) in m.terms.iter_mut().zip(&part.terms) {
+                    t.value += p.value;
+                }
+                for (layer, extra) in m.matches.iter_mut().zip(part.matches) {
+                    layer.extend(extra);
+                }
+                m
+            }
+        });
+    }
+    let mut merged = merged.ok_or_else(|| TrainError::Data("an empty batch".into()))?;
+    merged.total = Tensor::new(merged.total_value, x.device())?;
+    Ok((grads, merged))
+}
+
 fn layer_outputs(out: &linedet3d::LetrOutput) -> Vec<(Tensor, Tensor)> {
     std::iter::once((out.pred_logits.clone(), out.pred_lines.clone()))
         .chain(
@@ -991,5 +1059,86 @@ mod tests {
         assert_eq!(stats.updated, stats.in_place);
         // Every trainable variable is in the graph and gets a gradient.
         assert_eq!(stats.updated, n_vars);
+    }
+
+    /// The sharded step: its gradients and loss equal the whole batch's (dropout off), and
+    /// with dropout on it is reproducible (each shard has its own dropout stream).
+    #[test]
+    fn sharded_step_matches_the_whole_batch_and_is_reproducible() {
+        let grads_of = |dropout: f64, shards: usize| {
+            let mut cfg = tiny_config();
+            cfg.network.dropout = dropout;
+            let net = cfg.network_for(&cfg.stages[0]);
+            let varmap = VarMap::new();
+            let vb = seeded_var_builder(&varmap, 3, DType::F32, &Device::Cpu);
+            let rng = DropoutRng::new(0);
+            let detector = Detector::new(&net, 1, &rng, vb).unwrap();
+            let groups = param_groups(&varmap, &net, 1).unwrap();
+            let vars: Vec<candle_core::Var> = groups
+                .backbone
+                .iter()
+                .chain(&groups.rest)
+                .map(|(_, v)| v.clone())
+                .collect();
+            let mut sources = plane_sources(32, 24, None);
+            let plan = BatchPlan {
+                samples: epoch_samples(1, 1, 0, 5, true, 0, 0.0),
+                batch_size: 5,
+                cutout: None,
+                normalization: Normalization::new([0.0, 0.0, 1000.0], [200.0, 200.0, 50.0])
+                    .unwrap(),
+                width: 32,
+                height: 24,
+            };
+            let batch = crate::data::make_batch(&mut sources, &plan, 0).unwrap();
+            let x = batch.input_tensor(&Device::Cpu).unwrap();
+            let criterion = SetCriterion::new(cfg.loss_for(&cfg.stages[0])).unwrap();
+            let (g, loss) = if shards == 1 {
+                let out = detector.forward(&x, true).unwrap();
+                let l = criterion
+                    .compute(&layer_outputs(&out), &batch.targets)
+                    .unwrap();
+                (l.total.backward().unwrap(), l)
+            } else {
+                sharded_step(
+                    &detector,
+                    &criterion,
+                    &x,
+                    &batch.targets,
+                    shards,
+                    &vars,
+                    net.num_queries,
+                    11,
+                )
+                .unwrap()
+            };
+            let flat: Vec<f32> = vars
+                .iter()
+                .flat_map(|v| {
+                    g.get(v.as_tensor())
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+                .collect();
+            (flat, loss.total_value, loss.terms.len())
+        };
+        let (whole, l1, n1) = grads_of(0.0, 1);
+        for shards in [2, 3] {
+            let (part, l, n) = grads_of(0.0, shards);
+            assert_eq!(n, n1);
+            assert!((l - l1).abs() <= 1e-5 * l1.abs().max(1.0), "{l} vs {l1}");
+            let scale = whole.iter().fold(0f32, |m, v| m.max(v.abs()));
+            for (a, b) in whole.iter().zip(&part) {
+                assert!((a - b).abs() <= 1e-4 * scale, "{shards} shards: {a} vs {b}");
+            }
+        }
+        let (a, la, _) = grads_of(0.1, 2);
+        let (b, lb, _) = grads_of(0.1, 2);
+        assert_eq!(la, lb);
+        assert_eq!(a, b);
+        assert_ne!(a, whole, "dropout is active in the sharded step");
     }
 }

@@ -42,6 +42,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    linedet3d::parallel::configure_threads();
     // A bug must still end in one readable line, not a backtrace.
     std::panic::set_hook(Box::new(|info| {
         eprintln!("binpose: internal error: {info}");
