@@ -379,13 +379,28 @@ pub fn scans_csv(results: &[ScanResult]) -> String {
     out
 }
 
-/// Error CDF charts (e_TE and e_RE, one curve per solver) as two PNGs in `dir`.
+/// The CDF of the solved scans' errors as a fraction of all `total` scans: a method that
+/// fails on some scans never reaches 1.
+fn cdf_of_all(values: &[f64], total: usize) -> Vec<(f64, f64)> {
+    let scale = if total > 0 {
+        values.len() as f64 / total as f64
+    } else {
+        1.0
+    };
+    cdf_points(values)
+        .into_iter()
+        .map(|(x, y)| (x, y * scale))
+        .collect()
+}
+
+/// Error CDF charts (e_TE and e_RE, one curve per solver, as fractions of all scans, failures
+/// included) as two PNGs in `dir`.
 pub fn write_cdf_plots(results: &[ScanResult], solvers: &[SolverKind], dir: &Path) -> Result<()> {
     for (file, title, label, pick) in [
         ("cdf_ete.png", "translation error CDF", "e_TE (cm)", 0usize),
         ("cdf_ere.png", "rotation error CDF", "e_RE (deg)", 1usize),
     ] {
-        let mut plot = LinePlot::new(title, label, "fraction of scans");
+        let mut plot = LinePlot::new(title, label, "fraction of all scans");
         for &s in solvers {
             let values: Vec<f64> = results
                 .iter()
@@ -398,7 +413,7 @@ pub fn write_cdf_plots(results: &[ScanResult], solvers: &[SolverKind], dir: &Pat
                     _ => None,
                 })
                 .collect();
-            plot = plot.with_series(s.name(), cdf_points(&values));
+            plot = plot.with_series(s.name(), cdf_of_all(&values, results.len()));
         }
         plot.render(640, 400)?.save_png(&dir.join(file))?;
     }
@@ -647,13 +662,14 @@ pub fn method_csv(runs: &[MethodRun]) -> String {
     out
 }
 
-/// Error CDF charts of any runs (one curve each): `PREFIX_ete.png` and `PREFIX_ere.png` in `dir`.
+/// Error CDF charts of any runs (one curve each, fractions of all scans): `PREFIX_ete.png` and
+/// `PREFIX_ere.png` in `dir`.
 pub fn write_method_cdf_plots(runs: &[MethodRun], dir: &Path, prefix: &str) -> Result<()> {
     for (file, title, label, pick) in [
         ("ete", "translation error CDF", "e_TE (cm)", 0usize),
         ("ere", "rotation error CDF", "e_RE (deg)", 1usize),
     ] {
-        let mut plot = LinePlot::new(title, label, "fraction of scans");
+        let mut plot = LinePlot::new(title, label, "fraction of all scans");
         for run in runs {
             let values: Vec<f64> = run
                 .scans
@@ -667,7 +683,7 @@ pub fn write_method_cdf_plots(runs: &[MethodRun], dir: &Path, prefix: &str) -> R
                     SolverOutcome::Failed(_) => None,
                 })
                 .collect();
-            plot = plot.with_series(&run.name, cdf_points(&values));
+            plot = plot.with_series(&run.name, cdf_of_all(&values, run.scans.len()));
         }
         plot.render(640, 400)?
             .save_png(&dir.join(format!("{prefix}_{file}.png")))?;
