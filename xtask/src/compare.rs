@@ -4,14 +4,13 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use bin_cloud::Dataset;
 use binpose::evaluate::{
     method_csv, solver_summary, write_method_cdf_plots, MethodRun, SolverSummary,
 };
 use binpose::model::default_model_dir;
 use binpose::pipeline::SolverKind;
 
-use crate::defaults::{ensure_default_dataset, DEFAULT_DATASET_DIR};
+use crate::defaults::DEFAULT_DATASET_DIR;
 use crate::eval::{split_of, write_file};
 
 /// Arguments of `cargo xtask compare`.
@@ -62,18 +61,6 @@ fn training_text(seconds: Option<f64>) -> String {
     })
 }
 
-fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".to_string())
-}
-
 fn git_commit() -> Option<String> {
     let out = std::process::Command::new("git")
         .args(["rev-parse", "--short", "HEAD"])
@@ -89,21 +76,8 @@ fn git_commit() -> Option<String> {
 pub fn run(args: CompareArgs) -> Result<()> {
     let split = split_of(&args.split);
     let default_data = args.dataset.is_none();
-    let (json, lines) = match (&args.dataset, &args.lines_dir) {
-        (Some(d), Some(l)) => (d.clone(), l.clone()),
-        _ => {
-            let root = crate::repo_root().join(DEFAULT_DATASET_DIR);
-            ensure_default_dataset(&root)?;
-            (root.join("dataset.json"), root.join("lines"))
-        }
-    };
-    let dataset = Dataset::open(&json, &lines).with_context(|| {
-        format!(
-            "opening dataset {} (lines {})",
-            json.display(),
-            lines.display()
-        )
-    })?;
+    let (dataset, json) =
+        crate::eval::open_dataset(args.dataset.as_deref(), args.lines_dir.as_deref())?;
     let n = dataset.len(split);
     if n == 0 {
         anyhow::bail!("{}: the {} split is empty", json.display(), args.split);
@@ -256,14 +230,13 @@ fn markdown(m: &MarkdownInput<'_>) -> String {
             })
             .unwrap_or_else(|| p.to_string())
     };
-    let threads = std::thread::available_parallelism().map_or(1, usize::from);
     let mut s = String::new();
     let _ = writeln!(s, "# Results: every method on one split\n");
     let _ = writeln!(
         s,
         "Written by `cargo xtask compare --split {}`{}. Scans: the {} split of {} ({} scans, {} \
          scenes none of which any model was trained on). Models: LeTR 3D `{}`, CNN baseline \
-         `{}`. Machine: {}, {} hardware threads, no GPU.\n",
+         `{}`. Machine: {}, no GPU.\n",
         m.split,
         git_commit().map_or(String::new(), |c| format!(" at commit {c}")),
         m.split,
@@ -272,8 +245,7 @@ fn markdown(m: &MarkdownInput<'_>) -> String {
         m.scenes,
         rel(m.letr_model),
         rel(m.cnn_model),
-        cpu_model(),
-        threads
+        binpose_train::machine()
     );
     let _ = writeln!(s, "## Measured here\n");
     let _ = writeln!(

@@ -93,11 +93,14 @@ pub(crate) fn split_of(name: &str) -> Split {
     }
 }
 
-/// Runs `cargo xtask eval`.
-pub fn run(args: EvalArgs) -> Result<()> {
-    let split = split_of(&args.split);
-    let (json, lines) = match (&args.dataset, &args.lines_dir) {
-        (Some(d), Some(l)) => (d.clone(), l.clone()),
+/// The dataset of `--dataset` / `--lines-dir`, or the default synthetic one (rendered when
+/// absent); also the path of its dataset.json.
+pub(crate) fn open_dataset(
+    dataset: Option<&Path>,
+    lines_dir: Option<&Path>,
+) -> Result<(Dataset, PathBuf)> {
+    let (json, lines) = match (dataset, lines_dir) {
+        (Some(d), Some(l)) => (d.to_path_buf(), l.to_path_buf()),
         _ => {
             let root = crate::repo_root().join(DEFAULT_DATASET_DIR);
             ensure_default_dataset(&root)?;
@@ -111,6 +114,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
             lines.display()
         )
     })?;
+    Ok((dataset, json))
+}
+
+/// Runs `cargo xtask eval`.
+pub fn run(args: EvalArgs) -> Result<()> {
+    let split = split_of(&args.split);
+    let (dataset, json) = open_dataset(args.dataset.as_deref(), args.lines_dir.as_deref())?;
     if args.method != MethodChoice::Letr {
         return run_baseline(&args, &dataset, split, &json);
     }

@@ -97,6 +97,50 @@ pub fn load_cnn(model: Option<&Path>) -> Result<(PathBuf, CnnEstimator)> {
     Ok((dir, est))
 }
 
+/// `name` (and with `refine` also `name-refined`: its pose refined on the scan) on every scan;
+/// `estimate` gives the method's pose and residual for a loaded sample.
+fn runs_with_refinement(
+    name: &str,
+    dataset: &Dataset,
+    split: Split,
+    refine: bool,
+    estimate: impl Fn(&Sample) -> Result<(Pose, f64)>,
+) -> Vec<MethodRun> {
+    let variants: &[bool] = if refine { &[false, true] } else { &[false] };
+    variants
+        .iter()
+        .map(|&with_refine| {
+            let run_name = if with_refine {
+                format!("{name}-refined")
+            } else {
+                name.to_string()
+            };
+            let bar = progress_bar(dataset.len(split), &run_name);
+            let scans = evaluate_method(
+                dataset,
+                split,
+                |s| {
+                    let (pose, residual) = estimate(s)?;
+                    if with_refine {
+                        refined(s, &pose)
+                    } else {
+                        Ok((pose, residual))
+                    }
+                },
+                |r| {
+                    bar.inc(1);
+                    report_failure(&bar, &r.scene, &r.scan_id, &r.outcome);
+                },
+            );
+            bar.finish_and_clear();
+            MethodRun {
+                name: run_name,
+                scans,
+            }
+        })
+        .collect()
+}
+
 /// The CNN baseline on every scan (`cnn`), and with `refine` also its pose refined on the
 /// scan (`cnn-refined`).
 pub fn cnn_runs(
@@ -105,73 +149,20 @@ pub fn cnn_runs(
     split: Split,
     refine: bool,
 ) -> Vec<MethodRun> {
-    let mut runs = Vec::new();
-    let variants: &[bool] = if refine { &[false, true] } else { &[false] };
-    for &with_refine in variants {
-        let name = if with_refine { "cnn-refined" } else { "cnn" };
-        let bar = progress_bar(dataset.len(split), name);
-        let scans = evaluate_method(
-            dataset,
-            split,
-            |s| {
-                let pose = est.estimate(&s.cloud).context("CNN")?;
-                if with_refine {
-                    refined(s, &pose)
-                } else {
-                    Ok((pose, f64::NAN))
-                }
-            },
-            |r| {
-                bar.inc(1);
-                report_failure(&bar, &r.scene, &r.scan_id, &r.outcome);
-            },
-        );
-        bar.finish_and_clear();
-        runs.push(MethodRun {
-            name: name.to_string(),
-            scans,
-        });
-    }
-    runs
+    runs_with_refinement("cnn", dataset, split, refine, |s| {
+        Ok((est.estimate(&s.cloud).context("CNN")?, f64::NAN))
+    })
 }
 
 /// The classical baseline (RANSAC rim plane + rectangle of the known size) on every scan
 /// (`classic`), and with `refine` also its pose refined on the scan (`classic-refined`).
 pub fn classic_runs(dataset: &Dataset, split: Split, refine: bool) -> Vec<MethodRun> {
     let cfg = ClassicConfig::default();
-    let mut runs = Vec::new();
-    let variants: &[bool] = if refine { &[false, true] } else { &[false] };
-    for &with_refine in variants {
-        let name = if with_refine {
-            "classic-refined"
-        } else {
-            "classic"
-        };
-        let bar = progress_bar(dataset.len(split), name);
-        let scans = evaluate_method(
-            dataset,
-            split,
-            |s| {
-                let bin = bin_of(s)?;
-                let c = &s.cloud;
-                let fit = classic_pose(c.points(), c.width(), c.height(), &bin, &cfg)
-                    .context("classical fit")?;
-                if with_refine {
-                    refined(s, &fit.pose)
-                } else {
-                    Ok((fit.pose, fit.residual_mm))
-                }
-            },
-            |r| {
-                bar.inc(1);
-                report_failure(&bar, &r.scene, &r.scan_id, &r.outcome);
-            },
-        );
-        bar.finish_and_clear();
-        runs.push(MethodRun {
-            name: name.to_string(),
-            scans,
-        });
-    }
-    runs
+    runs_with_refinement("classic", dataset, split, refine, |s| {
+        let bin = bin_of(s)?;
+        let c = &s.cloud;
+        let fit =
+            classic_pose(c.points(), c.width(), c.height(), &bin, &cfg).context("classical fit")?;
+        Ok((fit.pose, fit.residual_mm))
+    })
 }

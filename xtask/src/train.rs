@@ -401,7 +401,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             "seed": cfg.seed,
             "epochs_logged": summary.epochs.len(),
             "wall_seconds_this_run": seconds,
-            "machine": machine(),
+            "machine": binpose_train::machine(),
         }),
     };
     if summary.model_path != out.join(WEIGHTS_FILE) {
@@ -415,20 +415,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
         out.display()
     );
     Ok(())
-}
-
-fn machine() -> String {
-    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let model = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_default();
-    format!("{cpus} cores, {model}")
 }
 
 /// Training loss, validation loss and validation pose error per epoch, as a PNG.

@@ -104,16 +104,8 @@ impl DatasetPoseSource {
         width: usize,
         height: usize,
     ) -> Result<Self> {
-        let dataset = Dataset::open(dataset_json, lines_dir)?;
-        if dataset.is_empty(split) {
-            return Err(CnnError::Data(format!(
-                "{}: split {} is empty",
-                dataset_json.display(),
-                split.name()
-            )));
-        }
         Ok(Self {
-            dataset,
+            dataset: binpose_train::data::open_split(dataset_json, lines_dir, split)?,
             split,
             width,
             height,

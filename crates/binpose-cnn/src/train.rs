@@ -467,20 +467,6 @@ fn read_checkpoint(path: &Path, device: &Device) -> Result<LoadedCheckpoint> {
     })
 }
 
-fn machine() -> String {
-    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    let model = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_default();
-    format!("{cpus} cores, {model}")
-}
-
 fn open_sources(cfg: &CnnTrainConfig) -> Result<PoseSources> {
     let (w, h) = (cfg.network.input_width, cfg.network.input_height);
     let synth = match &cfg.synth {
@@ -760,7 +746,7 @@ pub fn train(
                 batch_size: cfg.batch_size,
                 seed: cfg.seed,
                 data: cfg.data_description(),
-                machine: machine(),
+                machine: binpose_train::machine(),
                 validation: last_val,
             },
         };

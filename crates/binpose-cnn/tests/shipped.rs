@@ -38,7 +38,10 @@ fn shipped_model_gives_proper_poses_on_the_committed_scans() {
         assert!((r.determinant() - 1.0).abs() < 1e-9);
         assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-9);
         let e = pose_metrics::pose_errors(&r_gt, &t_gt, r, &pose.translation_mm).unwrap();
-        eprintln!("{}: e_TE {:.2} cm, e_RE {:.2} deg", s["scan"], e.e_te_cm, e.e_re_deg);
+        eprintln!(
+            "{}: e_TE {:.2} cm, e_RE {:.2} deg",
+            s["scan"], e.e_te_cm, e.e_re_deg
+        );
         te += e.e_te_cm / 3.0;
         re += e.e_re_deg / 3.0;
     }

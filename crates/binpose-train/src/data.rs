@@ -115,21 +115,31 @@ impl DatasetSampleSource {
         width: usize,
         height: usize,
     ) -> Result<Self> {
-        let dataset = Dataset::open(dataset_json, lines_dir)?;
-        if dataset.is_empty(split) {
-            return Err(TrainError::Data(format!(
-                "{}: split {} is empty",
-                dataset_json.display(),
-                split.name()
-            )));
-        }
         Ok(Self {
-            dataset,
+            dataset: open_split(dataset_json, lines_dir, split)?,
             split,
             width,
             height,
         })
     }
+}
+
+/// Opens a dataset in the published layout for training on `split`: an error naming the file
+/// when the split is empty.
+pub fn open_split(
+    dataset_json: &std::path::Path,
+    lines_dir: &std::path::Path,
+    split: Split,
+) -> Result<Dataset> {
+    let dataset = Dataset::open(dataset_json, lines_dir)?;
+    if dataset.is_empty(split) {
+        return Err(TrainError::Data(format!(
+            "{}: split {} is empty",
+            dataset_json.display(),
+            split.name()
+        )));
+    }
+    Ok(dataset)
 }
 
 impl SampleSource for DatasetSampleSource {

@@ -26,6 +26,22 @@ pub mod seed;
 pub mod trainer;
 
 pub use config::{DataConfig, DatasetSource, StageConfig, TrainConfig};
+
+/// The machine in words for training records and reports: `"N cores, CPU model"` (the model
+/// from `/proc/cpuinfo` where there is one).
+pub fn machine() -> String {
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_default();
+    format!("{cpus} cores, {model}")
+}
 pub use error::{Result, TrainError};
 pub use optim::{AdamW, AdamWConfig, ParamGroup};
 pub use schedule::LrSchedule;

@@ -336,44 +336,48 @@ pub fn markdown_scene_table(report: &EvalReport) -> String {
     out
 }
 
+/// A CSV field, quoted when it holds a comma, a quote or a newline.
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// One per-scan CSV row: `scene,scan_id,name,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure`.
+fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverOutcome, ms: f64) {
+    let (scene, scan_id, name) = (csv_field(scene), csv_field(scan_id), csv_field(name));
+    match o {
+        SolverOutcome::Solved {
+            errors,
+            residual_mm,
+        } => out.push_str(&format!(
+            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},\n",
+            errors.e_te_cm, errors.e_re_deg, errors.e_re_nosym_deg,
+        )),
+        SolverOutcome::Failed(why) => out.push_str(&format!(
+            "{scene},{scan_id},{name},,,,,{ms:.2},{}\n",
+            csv_field(why)
+        )),
+    }
+}
+
 /// Per-scan CSV: `scene,scan_id,solver,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,detect_ms,failure`.
 pub fn scans_csv(results: &[ScanResult]) -> String {
     let mut out = String::from(
         "scene,scan_id,solver,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,detect_ms,failure\n",
     );
-    let q = |s: &str| {
-        if s.contains([',', '"', '\n']) {
-            format!("\"{}\"", s.replace('"', "\"\""))
-        } else {
-            s.to_string()
-        }
-    };
     for r in results {
         for (solver, o) in &r.outcomes {
-            match o {
-                SolverOutcome::Solved {
-                    errors,
-                    residual_mm,
-                } => out.push_str(&format!(
-                    "{},{},{},{:.4},{:.4},{:.4},{:.3},{:.2},\n",
-                    q(&r.scene),
-                    q(&r.scan_id),
-                    solver.name(),
-                    errors.e_te_cm,
-                    errors.e_re_deg,
-                    errors.e_re_nosym_deg,
-                    residual_mm,
-                    r.detect_ms
-                )),
-                SolverOutcome::Failed(why) => out.push_str(&format!(
-                    "{},{},{},,,,,{:.2},{}\n",
-                    q(&r.scene),
-                    q(&r.scan_id),
-                    solver.name(),
-                    r.detect_ms,
-                    q(why)
-                )),
-            }
+            csv_row(
+                &mut out,
+                &r.scene,
+                &r.scan_id,
+                solver.name(),
+                o,
+                r.detect_ms,
+            );
         }
     }
     out
@@ -624,39 +628,9 @@ pub fn method_csv(runs: &[MethodRun]) -> String {
     let mut out = String::from(
         "scene,scan_id,method,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure\n",
     );
-    let q = |s: &str| {
-        if s.contains([',', '"', '\n']) {
-            format!("\"{}\"", s.replace('"', "\"\""))
-        } else {
-            s.to_string()
-        }
-    };
     for run in runs {
         for r in &run.scans {
-            match &r.outcome {
-                SolverOutcome::Solved {
-                    errors,
-                    residual_mm,
-                } => out.push_str(&format!(
-                    "{},{},{},{:.4},{:.4},{:.4},{:.3},{:.2},\n",
-                    q(&r.scene),
-                    q(&r.scan_id),
-                    q(&run.name),
-                    errors.e_te_cm,
-                    errors.e_re_deg,
-                    errors.e_re_nosym_deg,
-                    residual_mm,
-                    r.ms
-                )),
-                SolverOutcome::Failed(why) => out.push_str(&format!(
-                    "{},{},{},,,,,{:.2},{}\n",
-                    q(&r.scene),
-                    q(&r.scan_id),
-                    q(&run.name),
-                    r.ms,
-                    q(why)
-                )),
-            }
+            csv_row(&mut out, &r.scene, &r.scan_id, &run.name, &r.outcome, r.ms);
         }
     }
     out
