@@ -82,7 +82,8 @@ pub struct RefineConfig {
     pub far_turn_deg: f64,
     /// Results whose translation moved more than this from the start are discarded (mm).
     pub max_shift_mm: f64,
-    /// Offsets tried then: this shift (mm) and 2.5 times it along each bin axis, each way.
+    /// Offsets tried then: this shift (mm) along each bin axis each way (and, when the fit is
+    /// still weak after those, 2.5 times it).
     pub offset_mm: f64,
     /// Yaw and tilts of the offset hypotheses (degrees).
     pub offset_yaw_deg: f64,
@@ -846,20 +847,22 @@ fn bands_of(cfg: &RefineConfig) -> &[f64] {
 const OFFSETS_FINISHED: usize = 3;
 
 /// Starts around `centre`: shifts along the bin's x and y axes, yaw and tilts each way.
-fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig) -> Vec<Pose> {
+fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig, far: bool) -> Vec<Pose> {
     let (x, y, _) = centre.axes();
+    let mut out = Vec::new();
+    if far {
+        // Far shifts only: a start stuck on part of the rim, e.g. slid along the bin's length
+        // by a rim that is partly out of view or occluded.
+        let d = 2.5 * cfg.offset_mm;
+        for shift in [x * d, -x * d, y * d, -y * d] {
+            out.push(Pose::new(centre.rotation, centre.translation_mm + shift));
+        }
+        return out;
+    }
     let d = cfg.offset_mm;
     let a = cfg.offset_yaw_deg.to_radians();
-    let mut out = Vec::new();
-    // Near shifts, then far ones (a start stuck on part of the rim, e.g. slid along the bin's
-    // length by a rim that is partly out of view or occluded).
-    for k in [1.0, 2.5] {
-        for shift in [x * d, -x * d, y * d, -y * d] {
-            out.push(Pose::new(
-                centre.rotation,
-                centre.translation_mm + shift * k,
-            ));
-        }
+    for shift in [x * d, -x * d, y * d, -y * d] {
+        out.push(Pose::new(centre.rotation, centre.translation_mm + shift));
     }
     for axis in [Vector3::z_axis(), Vector3::x_axis(), Vector3::y_axis()] {
         for s in [a, -a] {
@@ -918,12 +921,14 @@ pub fn refine_pose(
         |pose: &Pose| (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm;
     // Fine steps and the fine score of a coarse result; kept unless it went too far (a
     // refinement, not a search: a result far from the start is another object).
+    let max_coverage = std::cell::Cell::new(0.0f64);
     let mut finish = |k: usize,
                       coarse_pose: &Pose,
                       best: &mut Option<(usize, Pose, FitQuality)>| {
         match run_fine(&fine, coarse_pose, &geo, cfg) {
             Ok(pose) if !far_off(&pose) => {
                 let fit = score_geo(&fine, &pose, &geo, cfg);
+                max_coverage.set(max_coverage.get().max(fit.coverage));
                 results.push((k, pose, fit));
                 if best.as_ref().is_none_or(|b| fit.score > b.2.score) {
                     *best = Some((k, pose, fit));
@@ -948,19 +953,26 @@ pub fn refine_pose(
     // refined on the coarse points and scored there; only the best few of a round get the
     // fine steps (they cost most of a hypothesis on a full-resolution scan).
     let mut next = hypotheses.len();
-    for round in 0..2 {
+    // Near offsets around the start, then around the best fit; only if the rim's coverage is
+    // still low, far shifts around the start and around the best fit.
+    for (around_best, far) in [(false, false), (true, false), (false, true), (true, true)] {
         if !is_weak(&best) {
             break;
         }
-        let centre = match (round, &best) {
-            (1, Some(b)) => b.1,
+        // Far shifts are for a rim that is partly missing (no fit covers the outline), not for
+        // a full outline fitted loosely: there they only find other rectangles.
+        if far && max_coverage.get() >= cfg.min_coverage {
+            break;
+        }
+        let centre = match (around_best, &best) {
+            (true, Some(b)) => b.1,
             _ => *initial,
         };
         let mut ranked: Vec<(usize, Pose, f64)> = Vec::new();
-        for h in &offset_hypotheses(&centre, cfg) {
+        for h in &offset_hypotheses(&centre, cfg, far) {
             match run_coarse(&coarse, h, &geo, cfg) {
                 Ok(p) if !far_off(&p) => {
-                    ranked.push((next, p, score_geo(&coarse, &p, &geo, cfg).score));
+                    ranked.push((next, p, score_geo(&fine, &p, &geo, cfg).score));
                 }
                 Ok(_) => {}
                 Err(e) => coarse_err = Some(e),
