@@ -35,7 +35,10 @@ fn build_dtype(cfg: &BackboneConfig, dtype: DType) -> (VarMap, Backbone) {
 /// a fixed pseudo-random weight (Kaiming-like scale), so tests do not depend on the RNG.
 fn randomise_batch_norms(vm: &VarMap) {
     let data = vm.data().lock().unwrap();
-    for (i, (name, var)) in data.iter().enumerate() {
+    // In name order: the map's own order changes from run to run, and with it the weights.
+    let mut entries: Vec<_> = data.iter().collect();
+    entries.sort_by(|a, b| a.0.cmp(b.0));
+    for (i, (name, var)) in entries.into_iter().enumerate() {
         let n = var.elem_count();
         let v = values(n, i as f32 * 3.1);
         let v: Vec<f32> = if name.ends_with("running_var") {
