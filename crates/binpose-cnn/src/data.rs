@@ -9,9 +9,9 @@ use std::path::Path;
 
 use bin_cloud::augment::add_gaussian_noise;
 use bin_cloud::normalize::NormalizationAccumulator;
-use bin_cloud::{fit_to_input, is_valid_point, Dataset, Normalization, Split, StructuredCloud};
-use bin_synth::{StreamConfig, SynthConfig, SynthStream};
-use binpose_train::data::SampleRef;
+use bin_cloud::{is_valid_point, Dataset, Normalization, Split, StructuredCloud};
+use bin_synth::SynthConfig;
+use binpose_train::data::{DatasetSampleSource, SampleRef, SampleSource, SynthSource, TrainSample};
 use binpose_train::seed::derive_seed;
 use nalgebra::{Matrix3, Vector3};
 use rand::SeedableRng;
@@ -21,10 +21,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{CnnError, Result};
 use crate::pose::PoseTargets;
-
-/// Attempts at a synthetic sample before giving up (a view is skipped when too little of the
-/// bin's rim is in the image).
-const SYNTH_ATTEMPTS: u64 = 32;
 
 /// Purposes of derived seeds of this crate (first key), distinct from binpose-train's.
 pub mod purpose {
@@ -45,55 +41,24 @@ pub struct PoseSample {
     pub transform_bin_to_camera: [[f64; 4]; 4],
 }
 
-/// The synthetic stream with poses.
-pub struct SynthPoseSource {
-    stream: SynthStream,
-}
+/// The synthetic stream with poses (binpose-train's source, keeping the pose).
+pub struct SynthPoseSource(SynthSource);
 
 impl SynthPoseSource {
     /// A stream of `synth` scenes delivered at `width x height`, seeded with `seed`.
     pub fn new(synth: &SynthConfig, width: usize, height: usize, seed: u64) -> Result<Self> {
-        let to_u32 = |v: usize| {
-            u32::try_from(v).map_err(|_| CnnError::Config(format!("input size {v} too large")))
-        };
-        let cfg = StreamConfig {
-            synth: synth.clone(),
-            ..StreamConfig::new(to_u32(width)?, to_u32(height)?)
-        };
-        Ok(Self {
-            stream: SynthStream::new(cfg, seed)?,
-        })
+        Ok(Self(SynthSource::new(synth, width, height, seed)?))
     }
 
     /// Sample `index` (a skipped view is replaced by a derived index, deterministically).
-    pub fn sample(&self, index: u64) -> Result<PoseSample> {
-        for attempt in 0..SYNTH_ATTEMPTS {
-            let i = if attempt == 0 {
-                index
-            } else {
-                derive_seed(index, &[attempt])
-            };
-            if let Some(s) = self.stream.sample(i)? {
-                return Ok(PoseSample {
-                    cloud: s.cloud,
-                    transform_bin_to_camera: s.truth.transform_bin_to_camera,
-                });
-            }
-        }
-        Err(CnnError::Data(format!(
-            "synthetic sample {index}: no usable view in {SYNTH_ATTEMPTS} attempts"
-        )))
+    pub fn sample(&mut self, index: u64) -> Result<PoseSample> {
+        Ok(PoseSample::from(self.0.sample(index)?))
     }
 }
 
 /// A split of a dataset in the published layout, resized to the input as the LeTR loader does
 /// (aspect kept, centred zero padding, nearest-exact).
-pub struct DatasetPoseSource {
-    dataset: Dataset,
-    split: Split,
-    width: usize,
-    height: usize,
-}
+pub struct DatasetPoseSource(DatasetSampleSource);
 
 impl DatasetPoseSource {
     /// Opens `dataset_json` with its `lines_dir` and serves `split` (which must not be empty).
@@ -104,17 +69,18 @@ impl DatasetPoseSource {
         width: usize,
         height: usize,
     ) -> Result<Self> {
-        Ok(Self {
-            dataset: binpose_train::data::open_split(dataset_json, lines_dir, split)?,
+        Ok(Self(DatasetSampleSource::open(
+            dataset_json,
+            lines_dir,
             split,
             width,
             height,
-        })
+        )?))
     }
 
     /// Entries in the split.
     pub fn len(&self) -> usize {
-        self.dataset.len(self.split)
+        self.0.entries().unwrap_or(0)
     }
 
     /// `true` for an empty split (never, after [`DatasetPoseSource::open`]).
@@ -123,13 +89,17 @@ impl DatasetPoseSource {
     }
 
     /// Entry `index`, resized to the input.
-    pub fn sample(&self, index: usize) -> Result<PoseSample> {
-        let s = self.dataset.load(self.split, index)?;
-        let (cloud, _) = fit_to_input(&s.cloud, self.width, self.height)?;
-        Ok(PoseSample {
-            cloud,
+    pub fn sample(&mut self, index: usize) -> Result<PoseSample> {
+        Ok(PoseSample::from(self.0.sample(index as u64)?))
+    }
+}
+
+impl From<TrainSample> for PoseSample {
+    fn from(s: TrainSample) -> Self {
+        Self {
+            cloud: s.cloud,
             transform_bin_to_camera: s.transform_bin_to_camera,
-        })
+        }
     }
 }
 
@@ -144,16 +114,16 @@ pub struct PoseSources {
 
 impl PoseSources {
     /// The sample a plan entry names.
-    pub fn get(&self, r: SampleRef) -> Result<PoseSample> {
+    pub fn get(&mut self, r: SampleRef) -> Result<PoseSample> {
         match r {
             SampleRef::Synthetic(i) => self
                 .synth
-                .as_ref()
+                .as_mut()
                 .ok_or_else(|| CnnError::Data("no synthetic source".into()))?
                 .sample(i),
             SampleRef::Dataset(i) => self
                 .dataset
-                .as_ref()
+                .as_mut()
                 .ok_or_else(|| CnnError::Data("no dataset source".into()))?
                 .sample(i),
         }
@@ -166,7 +136,7 @@ impl PoseSources {
 
     /// Per-channel statistics over the valid points of up to `samples` dataset entries
     /// (spread over the split) and `samples` synthetic samples keyed by `seed`.
-    pub fn normalization(&self, seed: u64, samples: usize) -> Result<Normalization> {
+    pub fn normalization(&mut self, seed: u64, samples: usize) -> Result<Normalization> {
         let mut acc = NormalizationAccumulator::default();
         let n = self.dataset_len();
         if n > 0 {
@@ -274,7 +244,7 @@ pub fn make_batch(
 /// each augmented with draws keyed to (`seed`, `epoch`, position).
 #[allow(clippy::too_many_arguments)]
 pub fn training_batch(
-    sources: &PoseSources,
+    sources: &mut PoseSources,
     plan: &[SampleRef],
     k: usize,
     batch_size: usize,

@@ -41,6 +41,8 @@ pub struct TrainSample {
     pub cloud: StructuredCloud,
     /// Ground-truth top edges, camera frame, mm, `[x1, y1, z1, x2, y2, z2]`.
     pub segments_camera_mm: Vec<[f64; 6]>,
+    /// Ground-truth row-major bin -> camera transform, mm.
+    pub transform_bin_to_camera: [[f64; 4]; 4],
 }
 
 /// A producer of samples at the network's input size.
@@ -84,6 +86,7 @@ impl SampleSource for SynthSource {
                 return Ok(TrainSample {
                     cloud: s.cloud,
                     segments_camera_mm: s.truth.segments_camera_mm.to_vec(),
+                    transform_bin_to_camera: s.truth.transform_bin_to_camera,
                 });
             }
         }
@@ -150,6 +153,7 @@ impl SampleSource for DatasetSampleSource {
         Ok(TrainSample {
             cloud,
             segments_camera_mm: s.segments_camera_mm,
+            transform_bin_to_camera: s.transform_bin_to_camera,
         })
     }
 
@@ -470,6 +474,13 @@ pub(crate) mod tests {
             Ok(TrainSample {
                 cloud,
                 segments_camera_mm,
+                // The square's centre, axes those of the camera, the top at z = 1000 mm.
+                transform_bin_to_camera: [
+                    [1.0, 0.0, 0.0, o],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 1000.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
             })
         }
 

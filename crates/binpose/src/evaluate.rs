@@ -49,6 +49,14 @@ pub struct ScanResult {
     pub solve_ms: Vec<f64>,
 }
 
+/// The scan's file stem (its index when it has none).
+fn scan_id_of(info: &bin_cloud::dataset::SampleInfo, index: usize) -> String {
+    info.scan_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| format!("{index}"))
+}
+
 /// Runs every scan of `split`; never stops at a bad scan (it becomes a failure with its
 /// reason). `progress` is called after each scan.
 pub fn evaluate(
@@ -60,11 +68,7 @@ pub fn evaluate(
 ) -> Vec<ScanResult> {
     let mut results = Vec::with_capacity(dataset.len(split));
     for (index, info) in dataset.infos(split).iter().enumerate() {
-        let scan_id = info
-            .scan_path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| format!("{index}"));
+        let scan_id = scan_id_of(info, index);
         let mut result = ScanResult {
             scene: info.scene.clone(),
             scan_id,
@@ -579,11 +583,7 @@ pub fn evaluate_method(
 ) -> Vec<MethodScan> {
     let mut out = Vec::with_capacity(dataset.len(split));
     for (index, info) in dataset.infos(split).iter().enumerate() {
-        let scan_id = info
-            .scan_path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| format!("{index}"));
+        let scan_id = scan_id_of(info, index);
         let mut scan = MethodScan {
             scene: info.scene.clone(),
             scan_id,

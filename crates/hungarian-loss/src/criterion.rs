@@ -392,6 +392,14 @@ mod tests {
             Target::new(vec![[0.1; 6], [0.7; 6], [0.4, 0.3, 0.2, 0.9, 0.8, 0.1]]),
             Target::new(vec![[0.5; 6]; 2]),
         ];
+        let flat = |g: &candle_core::backprop::GradStore, v: &candle_core::Var| {
+            g.get(v.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
         for focal in [false, true] {
             let c = SetCriterion::new(LossConfig {
                 focal,
@@ -424,20 +432,8 @@ mod tests {
                     .unwrap();
                 total += f64::from(out.total_value);
                 let g = out.total.backward().unwrap();
-                let a = g
-                    .get(lg.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap();
-                let b = g
-                    .get(ln.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap();
+                let a = flat(&g, &lg);
+                let b = flat(&g, &ln);
                 for (s, v) in g_lg.iter_mut().zip(a) {
                     *s += v;
                 }
@@ -450,20 +446,8 @@ mod tests {
                 "focal {focal}: {total} vs {}",
                 whole.total_value
             );
-            let w_lg = gw
-                .get(lg.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let w_ln = gw
-                .get(ln.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
+            let w_lg = flat(&gw, &lg);
+            let w_ln = flat(&gw, &ln);
             for (a, b) in w_lg.iter().zip(&g_lg).chain(w_ln.iter().zip(&g_ln)) {
                 assert!((a - b).abs() < 1e-5, "focal {focal}: {a} vs {b}");
             }
