@@ -200,15 +200,21 @@ fn im2col_rows_phased<T: Elem>(
         let p = off.rem_euclid(s as isize);
         (p as usize, (off - p) / s as isize)
     };
+    // Input rows the band reads, `[r_lo, r_hi)`: only those are split (a band of a few
+    // output rows reads a few input rows of each plane).
+    let r_lo = (oy0 * s).saturating_sub(g.pad).min(g.h);
+    let r_hi = ((oy1 - 1) * s + g.kh).saturating_sub(g.pad).min(g.h);
     let mut offsets = vec![0usize; s * s];
     let mut rows = col.chunks_exact_mut(n);
     for plane in x.chunks_exact(hw).take(g.c_in) {
         let mut o = 0;
         for py in 0..s {
+            // Phase rows i with s*i + py in [r_lo, r_hi).
+            let (i_lo, i_hi) = (dim(r_lo, py), dim(r_hi, py));
             for px in 0..s {
                 offsets[py * s + px] = o;
                 let (hp, wp) = (dim(g.h, py), dim(g.w, px));
-                for i in 0..hp {
+                for i in i_lo..i_hi.min(hp) {
                     let srow = &plane[(s * i + py) * g.w..(s * i + py + 1) * g.w];
                     for (d, v) in phases[o + i * wp..o + (i + 1) * wp]
                         .iter_mut()
@@ -348,16 +354,26 @@ fn check_len(v: &Option<Vec<f32>>, c_out: usize, what: &str) -> Result<()> {
 /// in the per-core cache).
 const BAND_FLOATS: usize = 1 << 17;
 
+/// Output floats of a 1x1 convolution's band (2 MB): the epilogue runs on the band while it is
+/// in cache and in parallel, and the bands are large enough that repacking the weights per
+/// band costs little. Measured against whole images and 0.5 / 1 / 4 MB bands on ResNet-50's
+/// 1x1 convolutions at 386 x 516 (`docs/performance.md`).
+const POINTWISE_BAND_FLOATS: usize = 1 << 19;
+
 /// Output rows per forward task of an image that is not kept for backward: bands of about
-/// [`BAND_FLOATS`] im2col elements, and at least `threads` tasks in all when the image is
+/// [`BAND_FLOATS`] im2col elements ([`POINTWISE_BAND_FLOATS`] output elements for a 1x1
+/// convolution), and at least `threads` tasks in all when the image is
 /// large enough.
 fn rows_per_task(g: &ConvGeom, threads: usize) -> usize {
-    let per_row = g.k() * g.w_out;
-    let mut rows = if g.is_pointwise() {
-        g.h_out
+    // A band's working set: its im2col block, or for a 1x1 convolution (no im2col) its
+    // output block, on which the epilogue then runs while it is in cache.
+    let per_row = if g.is_pointwise() { g.c_out } else { g.k() } * g.w_out;
+    let floats = if g.is_pointwise() {
+        POINTWISE_BAND_FLOATS
     } else {
-        (BAND_FLOATS / per_row.max(1)).clamp(1, g.h_out.max(1))
+        BAND_FLOATS
     };
+    let mut rows = (floats / per_row.max(1)).clamp(1, g.h_out.max(1));
     if threads > 1 && g.batch * g.h_out.div_ceil(rows.max(1)) < threads {
         rows = g.h_out.div_ceil(threads.div_ceil(g.batch.max(1))).max(1);
     }
@@ -454,33 +470,53 @@ impl<'a, T: Elem> EpiConsts<'a, T> {
 
     /// `row = act(row * scale[c] + shift[c] + r)` for one channel's (part of a) row.
     fn apply(&self, c: usize, row: &mut [T], r: Option<&[T]>) {
-        let Some((scale, shift)) = &self.affine else {
+        let Some((s, t)) = self.consts(c) else {
             return;
         };
+        let act = self.act();
+        match r {
+            Some(r) => row
+                .iter_mut()
+                .zip(r)
+                .for_each(|(v, r)| *v = act(*v * s + t + *r)),
+            None => row.iter_mut().for_each(|v| *v = act(*v * s + t)),
+        }
+    }
+
+    /// `dst = act(src * scale[c] + shift[c] + r)`: [`EpiConsts::apply`] fused with a copy.
+    fn apply_into(&self, c: usize, src: &[T], dst: &mut [T], r: Option<&[T]>) {
+        let Some((s, t)) = self.consts(c) else {
+            dst.copy_from_slice(src);
+            return;
+        };
+        let act = self.act();
+        match r {
+            Some(r) => dst
+                .iter_mut()
+                .zip(src.iter().zip(r))
+                .for_each(|(d, (v, r))| *d = act(*v * s + t + *r)),
+            None => dst
+                .iter_mut()
+                .zip(src)
+                .for_each(|(d, v)| *d = act(*v * s + t)),
+        }
+    }
+
+    /// Scale and shift of channel `c`, `None` when there is nothing to do.
+    fn consts(&self, c: usize) -> Option<(T, T)> {
+        let (scale, shift) = self.affine.as_ref()?;
         let zero = T::from_f64(0.0);
-        let (s, t) = (
+        Some((
             scale.get(c).copied().unwrap_or(zero),
             shift.get(c).copied().unwrap_or(zero),
-        );
-        match r {
-            Some(r) => {
-                for (v, r) in row.iter_mut().zip(r) {
-                    *v = *v * s + t + *r;
-                }
-            }
-            None => {
-                for v in row.iter_mut() {
-                    *v = *v * s + t;
-                }
-            }
-        }
-        if self.relu {
-            for v in row.iter_mut() {
-                if *v < zero {
-                    *v = zero;
-                }
-            }
-        }
+        ))
+    }
+
+    /// The activation as a select (so the loops above vectorise; a conditional store does
+    /// not).
+    fn act(&self) -> impl Fn(T) -> T {
+        let (relu, zero) = (self.relu, T::from_f64(0.0));
+        move |v: T| if relu && v < zero { zero } else { v }
     }
 }
 
@@ -619,9 +655,8 @@ impl ConvOp {
                     // (tasks of one image cover disjoint row bands).
                     #[allow(unsafe_code)]
                     let dst = unsafe { ys.slice(b * g.y_len() + c * n + c0, nc) }?;
-                    dst.copy_from_slice(src);
                     let r = extra_row(&epi, b, c, c0, nc, g);
-                    epi.apply(c, dst, r);
+                    epi.apply_into(c, src, dst, r);
                 }
                 Ok(())
             })
@@ -1071,7 +1106,26 @@ mod tests {
             let x: Vec<f32> = (0..g.x_len()).map(|i| (i as f32 * 0.77).sin()).collect();
             let mut col = vec![f32::NAN; g.k() * g.n()];
             im2col(&g, &x, &mut col);
-            assert_eq!(col, naive_im2col(&g, &x), "im2col {h}x{w} k{k} s{s} p{p}");
+            let want = naive_im2col(&g, &x);
+            assert_eq!(col, want, "im2col {h}x{w} k{k} s{s} p{p}");
+            // Row bands give the full matrix's columns, also after a call on other values
+            // (the strided path's scratch then holds stale rows that must not be read).
+            for band in 1..=3 {
+                let mut oy0 = 0;
+                while oy0 < g.h_out {
+                    let oy1 = (oy0 + band).min(g.h_out);
+                    let nan = vec![f32::NAN; x.len()];
+                    im2col(&g, &nan, &mut vec![0.0; g.k() * g.n()]);
+                    let nc = (oy1 - oy0) * g.w_out;
+                    let mut part = vec![0.0; g.k() * nc];
+                    im2col_rows(&g, &x, oy0, oy1, &mut part);
+                    for (r, row) in part.chunks_exact(nc).enumerate() {
+                        let full = &want[r * g.n() + oy0 * g.w_out..][..nc];
+                        assert_eq!(row, full, "band {oy0}..{oy1} of {h}x{w} k{k} s{s} p{p}");
+                    }
+                    oy0 = oy1;
+                }
+            }
             // <im2col(x), c> == <x, col2im(c)>
             let c: Vec<f32> = (0..col.len()).map(|i| (i as f32 * 0.31).cos()).collect();
             let mut dx = vec![0.0; x.len()];

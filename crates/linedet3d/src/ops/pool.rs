@@ -94,10 +94,9 @@ impl MaxPool {
                 let y1 = (oy * g.s + g.k - g.p).min(g.h);
                 colmax.fill(T::from_f64(f64::NEG_INFINITY));
                 for row in plane[y0 * g.w..y1 * g.w].chunks_exact(g.w) {
+                    // A select, not a conditional store, so that the loop vectorises.
                     for (m, &v) in colmax.iter_mut().zip(row) {
-                        if v > *m || is_nan(v) {
-                            *m = v;
-                        }
+                        *m = if v > *m || is_nan(v) { v } else { *m };
                     }
                 }
                 for (ox, o) in orow.iter_mut().enumerate() {
