@@ -2,7 +2,8 @@
 //! Backbone forward (inference) and forward+backward timings, ours (im2col ops with fused
 //! frozen batch norm) against the same network built from candle's own conv2d.
 //!
-//! `RAYON_NUM_THREADS=1 cargo bench -p linedet3d --bench backbone [filter]`
+//! `RAYON_NUM_THREADS=1 cargo bench -p linedet3d --bench backbone [filter]` (`conv3x3` for the
+//! Winograd comparison).
 
 use std::time::Duration;
 
@@ -10,7 +11,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use linedet3d::backbone::{Backbone, BackboneConfig, ResNetKind};
-use linedet3d::ops::max_pool2d_3x3_s2_p1;
+use linedet3d::ops::{
+    conv2d_fused, conv3x3_winograd, max_pool2d_3x3_s2_p1, ConvEpilogue, WinogradWeights,
+};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -183,8 +186,51 @@ fn bench(c: &mut Criterion) {
     g.bench_function("ours_infer/r50_386x516/1", |bch| {
         bch.iter(|| bb.forward_inference(&x).unwrap())
     });
+    // As a loaded model: the 3x3 stride-1 weights transformed once for the Winograd path.
+    bb.prepare_inference().unwrap();
+    g.bench_function("ours_infer_prepared/r50_386x516/1", |bch| {
+        bch.iter(|| bb.forward_inference(&x).unwrap())
+    });
     g.finish();
 }
 
-criterion_group!(benches, bench);
+/// ResNet-50's 3x3 stride-1 convolutions at 386 x 516 (batch 1, frozen batch norm and ReLU
+/// fused): im2col + product against Winograd F(4x4, 3x3) with prepared weights, and the
+/// weight transform itself.
+fn conv3x3(c: &mut Criterion) {
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into());
+    let mut g = c.benchmark_group(format!("conv3x3_t{threads}"));
+    g.sample_size(20)
+        .warm_up_time(Duration::from_millis(300))
+        .measurement_time(Duration::from_secs(1));
+    for (ch, h, w) in [
+        (64usize, 97usize, 129usize),
+        (128, 49, 65),
+        (256, 25, 33),
+        (512, 13, 17),
+    ] {
+        let x = Tensor::randn(0f32, 1.0, (1, ch, h, w), &Device::Cpu).unwrap();
+        let wt = Tensor::randn(0f32, 0.05, (ch, ch, 3, 3), &Device::Cpu).unwrap();
+        let (scale, shift) = (vec![0.9f32; ch], vec![0.1f32; ch]);
+        let epi = ConvEpilogue {
+            scale: Some(scale.clone()),
+            shift: Some(shift.clone()),
+            relu: true,
+        };
+        let ww = WinogradWeights::from_tensor(&wt, Some(&scale)).unwrap();
+        let id = format!("{ch}ch_{h}x{w}");
+        g.bench_function(BenchmarkId::new("im2col", &id), |bch| {
+            bch.iter(|| conv2d_fused(&x, &wt, None, 1, 1, &epi).unwrap())
+        });
+        g.bench_function(BenchmarkId::new("winograd", &id), |bch| {
+            bch.iter(|| conv3x3_winograd(&x, &ww, Some(&shift), None, true).unwrap())
+        });
+        g.bench_function(BenchmarkId::new("weight_transform", &id), |bch| {
+            bch.iter(|| WinogradWeights::from_tensor(&wt, Some(&scale)).unwrap())
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, conv3x3);
 criterion_main!(benches);

@@ -9,11 +9,16 @@
 //! trained; each frozen batch norm is applied as a per-channel affine fused into the
 //! convolution before it (see [`crate::ops::conv2d_fused`]).
 
+use std::sync::{Arc, OnceLock};
+
 use candle_core::{bail, DType, Result, Tensor, D};
 use candle_nn::{init, Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::{conv2d_fused, max_pool2d_3x3_s2_p1, ConvEpilogue};
+use crate::ops::{
+    conv2d_fused, conv3x3_winograd, max_pool2d_3x3_s2_p1, winograd_pays, ConvEpilogue,
+    WinogradWeights,
+};
 
 /// The frozen batch norm's epsilon (DETR's `FrozenBatchNorm2d`).
 pub const FROZEN_BN_EPS: f32 = 1e-5;
@@ -188,6 +193,9 @@ struct ConvBn {
     bn: FrozenBatchNorm,
     stride: usize,
     padding: usize,
+    /// Winograd-transformed weights (batch-norm scale folded in), set by
+    /// [`Backbone::prepare_inference`] for a 3x3 stride-1 convolution; shared by clones.
+    winograd: Arc<OnceLock<Arc<WinogradWeights>>>,
 }
 
 /// torchvision's ResNet initialisation: Kaiming normal, fan-out, ReLU gain.
@@ -215,7 +223,28 @@ impl ConvBn {
             bn: FrozenBatchNorm::new(c_out, bn_vb)?,
             stride,
             padding: kernel / 2,
+            winograd: Arc::default(),
         })
+    }
+
+    /// A 3x3, stride-1, padding-1 f32 convolution (the Winograd path's shape).
+    fn is_winograd_shape(&self) -> bool {
+        self.stride == 1
+            && self.padding == 1
+            && self.weight.dtype() == DType::F32
+            && matches!(self.weight.dims(), [_, _, 3, 3])
+    }
+
+    /// Transforms and keeps the weights for the Winograd path (inference of loaded, fixed
+    /// weights).
+    fn prepare_inference(&self) -> Result<()> {
+        if self.is_winograd_shape() && self.winograd.get().is_none() {
+            let (scale, _) = self.bn.scale_shift()?;
+            let ww = WinogradWeights::from_tensor(&self.weight.detach(), Some(&scale))?;
+            // A concurrent caller may have set it first: same values.
+            let _ = self.winograd.set(Arc::new(ww));
+        }
+        Ok(())
     }
 
     /// `act(bn(conv(x)) + residual)`; `train == false` detaches the weight (no graph).
@@ -227,6 +256,25 @@ impl ConvBn {
         train: bool,
     ) -> Result<Tensor> {
         let (scale, shift) = self.bn.scale_shift()?;
+        if !train && self.is_winograd_shape() {
+            let &[_, c_in, h, w] = x.dims() else {
+                bail!("conv: expected input [B, C, H, W], got {:?}", x.dims());
+            };
+            let prepared = self.winograd.get();
+            if winograd_pays(c_in, self.weight.dim(0)?, h, w, prepared.is_some()) {
+                let ww = match prepared {
+                    Some(ww) => ww.clone(),
+                    // Weights that may still change (a model in training): transform per call.
+                    None => Arc::new(WinogradWeights::from_tensor(
+                        &self.weight.detach(),
+                        Some(&scale),
+                    )?),
+                };
+                let x = x.detach();
+                let residual = residual.map(Tensor::detach);
+                return conv3x3_winograd(&x, &ww, Some(&shift), residual.as_ref(), relu);
+            }
+        }
         let epi = ConvEpilogue {
             scale: Some(scale),
             shift: Some(shift),
@@ -313,6 +361,28 @@ impl Block {
                 downsample,
             },
         })
+    }
+
+    fn convs(&self) -> Vec<&ConvBn> {
+        match self {
+            Block::Basic {
+                conv1,
+                conv2,
+                downsample,
+            } => [Some(conv1), Some(conv2), downsample.as_ref()]
+                .into_iter()
+                .flatten()
+                .collect(),
+            Block::Bottleneck {
+                conv1,
+                conv2,
+                conv3,
+                downsample,
+            } => [Some(conv1), Some(conv2), Some(conv3), downsample.as_ref()]
+                .into_iter()
+                .flatten()
+                .collect(),
+        }
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -436,6 +506,22 @@ impl Backbone {
                     }
                 }),
         }
+    }
+
+    /// Prepares inference with fixed weights: transforms the 3x3 stride-1 convolutions'
+    /// weights once for the Winograd path ([`crate::ops::conv3x3_winograd`]) and keeps them.
+    /// Later changes of the weights (an optimiser step, loading other values into the var
+    /// map) are not seen by [`Backbone::forward_inference`] afterwards, so call this only on a
+    /// model whose weights are final: [`crate::Detector::load`] does. Without it, inference
+    /// transforms the weights on every call.
+    pub fn prepare_inference(&self) -> Result<()> {
+        self.stem.prepare_inference()?;
+        for block in self.stages.iter().flatten() {
+            for conv in block.convs() {
+                conv.prepare_inference()?;
+            }
+        }
+        Ok(())
     }
 
     fn run(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {

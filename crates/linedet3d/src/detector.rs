@@ -49,7 +49,19 @@ impl Detector {
         let strict = strict_var_builder(weights, device)?;
         let model = Self::new(cfg, stage, &DropoutRng::default(), strict.vb.clone())?;
         let report = strict.finish()?;
+        model.prepare_inference()?;
         Ok((model, report))
+    }
+
+    /// Prepares inference with fixed weights (see [`crate::backbone::Backbone::prepare_inference`]):
+    /// [`Detector::load`] calls it; call it on a model built otherwise only once its weights
+    /// are final, as later changes are then not seen by [`Detector::infer`].
+    pub fn prepare_inference(&self) -> Result<()> {
+        let letr = match self {
+            Self::Coarse(m) => m,
+            Self::Fine(m) => m.coarse(),
+        };
+        Ok(letr.backbone.prepare_inference()?)
     }
 
     /// 1 for the coarse model, 2 for the fine one.

@@ -492,3 +492,61 @@ fn thread_split_matches_one_thread() {
         }
     }
 }
+
+/// The Winograd path of inference (3x3 stride-1 convolutions of 64+ channels) against the
+/// training path (im2col) on a ResNet-50 body: per-call transformed weights, then weights
+/// prepared once, both within rounding of the im2col result; and the Winograd op alone, with
+/// a residual, against `conv2d_fused`.
+#[test]
+fn winograd_inference_matches_the_training_path() {
+    use candle_core::DType;
+    use candle_nn::{VarBuilder, VarMap};
+    use linedet3d::backbone::{Backbone, BackboneConfig, ResNetKind};
+    use linedet3d::ops::{conv3x3_winograd, winograd_pays, WinogradWeights};
+
+    let cfg = BackboneConfig {
+        kind: ResNetKind::ResNet50,
+        base_width: 64,
+        num_stages: 2,
+        train_from_stage: 0,
+    };
+    // layer1's 3x3 convolutions run at 64 channels, 53 x 65 (odd sizes, partial tiles), on
+    // the Winograd path with and without prepared weights.
+    assert!(winograd_pays(64, 64, 53, 65, false));
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let bb = Backbone::new(&cfg, vb).unwrap();
+    let x = tensor(&[1, 3, 210, 259], 0.3);
+    let train = bb.forward(&x).unwrap();
+    let per_call = bb.forward_inference(&x).unwrap();
+    bb.prepare_inference().unwrap();
+    let prepared = bb.forward_inference(&x).unwrap();
+    for ((t, a), b) in train.iter().zip(&per_call).zip(&prepared) {
+        let scale = max_abs_diff(t, &t.zeros_like().unwrap());
+        assert!(scale > 0.0);
+        for (what, y) in [("per call", a), ("prepared", b)] {
+            let d = max_abs_diff(&t.detach(), y);
+            assert!(d <= 1e-4 * scale, "{what}: max diff {d} at scale {scale}");
+        }
+    }
+
+    // The op alone: scale folded into the weights, shift, residual and ReLU after.
+    let (ci, co, h, w) = (5, 7, 9, 14);
+    let x = tensor(&[2, ci, h, w], 1.0);
+    let wt = tensor(&[co, ci, 3, 3], 2.0);
+    let res = tensor(&[2, co, h, w], 3.0);
+    let scale = values(co, 4.0);
+    let shift = values(co, 5.0);
+    let epi = ConvEpilogue {
+        scale: Some(scale.clone()),
+        shift: Some(shift.clone()),
+        relu: true,
+    };
+    let want = conv2d_fused(&x, &wt, Some(&res), 1, 1, &epi).unwrap();
+    let ww = WinogradWeights::from_tensor(&wt, Some(&scale)).unwrap();
+    let got = conv3x3_winograd(&x, &ww, Some(&shift), Some(&res), true).unwrap();
+    assert!(max_abs_diff(&want, &got) < 1e-4);
+    // Mismatched inputs are errors, not panics.
+    assert!(conv3x3_winograd(&tensor(&[1, ci + 1, h, w], 1.0), &ww, None, None, false).is_err());
+    assert!(WinogradWeights::from_tensor(&tensor(&[co, ci, 1, 1], 1.0), None).is_err());
+}

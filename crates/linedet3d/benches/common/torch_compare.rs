@@ -62,6 +62,8 @@ fn build(name: &str) -> Case {
     let model = Detector::new(&cfg, 1, &DropoutRng::new(1), vb).unwrap();
     let x = input(&cfg, batch);
     if !train {
+        // As a loaded model (`Detector::load`): the weights are final.
+        model.prepare_inference().unwrap();
         return Case::Infer(Box::new((model, x)));
     }
     let groups = param_groups(&vm, &cfg, 1).unwrap();

@@ -8,8 +8,8 @@ use candle_core::{bail, Result, WithDType};
 pub(crate) trait Elem: WithDType {
     /// Runs `f` on a per-thread scratch buffer of exactly `len` elements, kept between calls
     /// (so im2col/col2im matrices are not a fresh zero-filled allocation every call).
-    /// `slot` 0 to 3 picks one of four independent buffers (the backward pass and the strided
-    /// im2col need several at once). Contents on entry are unspecified: `f` must write every element it reads. If the
+    /// `slot` 0 to 5 picks one of six independent buffers (the backward pass and the strided
+    /// im2col need several at once; 4 and 5 are the Winograd path's). Contents on entry are unspecified: `f` must write every element it reads. If the
     /// slot is already in use on this thread, `f` gets a fresh buffer instead.
     fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R;
 }
@@ -37,8 +37,10 @@ macro_rules! elem_with_scratch {
         impl Elem for $t {
             fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [Self]) -> R) -> R {
                 thread_local! {
-                    static SCRATCH: [std::cell::RefCell<Vec<$t>>; 4] = const {
+                    static SCRATCH: [std::cell::RefCell<Vec<$t>>; 6] = const {
                         [
+                            std::cell::RefCell::new(Vec::new()),
+                            std::cell::RefCell::new(Vec::new()),
                             std::cell::RefCell::new(Vec::new()),
                             std::cell::RefCell::new(Vec::new()),
                             std::cell::RefCell::new(Vec::new()),

@@ -6,6 +6,8 @@
 mod conv;
 mod matmul;
 mod pool;
+mod winograd;
 
 pub use conv::{conv2d, conv2d_fused, ConvEpilogue};
 pub use pool::max_pool2d_3x3_s2_p1;
+pub use winograd::{conv3x3_winograd, winograd_pays, WinogradWeights};
