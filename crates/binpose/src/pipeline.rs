@@ -11,6 +11,7 @@ use binpose_geom::{pose_from_segments, Pose, Segment3};
 use candle_core::{Device, Tensor};
 use linedet3d::Detector;
 use nalgebra::Point3;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::model::{BundlePaths, ModelCard};
@@ -288,10 +289,16 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     let is_weak = |r: &binpose_geom::refine::Refinement| {
         r.fit.coverage < cfg.min_coverage || r.fit.score < cfg.min_score
     };
+    // The starts are independent: pass 1 refines them on the rayon pool (results in start
+    // order, so the outcome does not depend on the thread count).
+    let quick_runs: Vec<_> = starts
+        .par_iter()
+        .map(|start| refine_pose(cloud.points(), start, &bin, &quick))
+        .collect();
     let mut results: Vec<Option<binpose_geom::refine::Refinement>> = Vec::new();
     let mut last_err = None;
-    for start in &starts {
-        match refine_pose(cloud.points(), start, &bin, &quick) {
+    for run in quick_runs {
+        match run {
             Ok(r) => results.push(Some(r)),
             Err(e) => {
                 last_err = Some(e);
