@@ -5,7 +5,8 @@ use std::io::BufRead;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use binpose_train::{AdamW, AdamWConfig, ParamGroup};
+use candle_nn::{VarBuilder, VarMap};
 use hungarian_loss::{LossConfig, SetCriterion, Target};
 use linedet3d::parallel::sharded_backward;
 use linedet3d::{param_groups, Detector, DropoutRng, LetrConfig, LetrOutput};
@@ -67,18 +68,24 @@ fn build(name: &str) -> Case {
         return Case::Infer(Box::new((model, x)));
     }
     let groups = param_groups(&vm, &cfg, 1).unwrap();
-    let vars: Vec<Var> = groups
+    let named: Vec<(String, Var)> = groups
         .backbone
         .iter()
         .chain(&groups.rest)
-        .map(|(_, v)| v.clone())
+        .cloned()
         .collect();
+    let vars: Vec<Var> = named.iter().map(|(_, v)| v.clone()).collect();
+    // The trainer's optimiser (binpose-train): in place, gradient clipping folded into the
+    // step; one learning rate for every parameter, as the PyTorch side.
     let opt = AdamW::new(
-        vars.clone(),
-        ParamsAdamW {
+        vec![ParamGroup {
+            name: "all".into(),
             lr: 1e-4,
+            vars: named,
+        }],
+        AdamWConfig {
             weight_decay: 1e-4,
-            ..Default::default()
+            ..AdamWConfig::default()
         },
     )
     .unwrap();
@@ -128,7 +135,7 @@ fn step(case: &mut Case) -> Vec<(&'static str, f64)> {
                 .and_then(|s| s.parse().ok())
                 .unwrap_or_else(rayon::current_num_threads);
             let t0 = Instant::now();
-            let (mut grads, t1, t2) = if shards > 1 {
+            let (grads, t1, t2) = if shards > 1 {
                 let q = c.queries;
                 let (g, _) = sharded_backward(&c.x, shards, &c.vars, |xs, r| {
                     let out = c.model.forward(xs, true)?;
@@ -149,30 +156,10 @@ fn step(case: &mut Case) -> Vec<(&'static str, f64)> {
                 (loss.total.backward().unwrap(), t1, t2)
             };
             let t3 = Instant::now();
-            let mut sq = 0f64;
-            for v in &c.vars {
-                if let Some(g) = grads.get(v.as_tensor()) {
-                    sq += f64::from(
-                        g.sqr()
-                            .unwrap()
-                            .sum_all()
-                            .unwrap()
-                            .to_scalar::<f32>()
-                            .unwrap(),
-                    );
-                }
-            }
-            let norm = sq.sqrt();
-            if norm > CLIP_MAX_NORM {
-                let s = CLIP_MAX_NORM / (norm + 1e-6);
-                for v in &c.vars {
-                    if let Some(g) = grads.remove(v.as_tensor()) {
-                        grads.insert(v.as_tensor(), g.affine(s, 0.0).unwrap());
-                    }
-                }
-            }
-            let t4 = Instant::now();
-            c.opt.step(&grads).unwrap();
+            // Clipping to total norm CLIP_MAX_NORM folded into the AdamW step (`clip` is 0,
+            // `adamw` both).
+            let t4 = t3;
+            c.opt.step(&grads, 1.0, Some(CLIP_MAX_NORM)).unwrap();
             let t5 = Instant::now();
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
             vec![
