@@ -2,8 +2,10 @@
 //! seeded dropout and the heads' MLP.
 //!
 //! candle's fused `LayerNorm` has no backward pass and its CPU random generator cannot be
-//! seeded, so both are composed here from ops that backpropagate and from a seeded ChaCha
-//! generator (training is reproducible from the seed).
+//! seeded: layer norm and the linear layer run as our own ops with their own backward pass on
+//! the CPU ([`crate::ops::layer_norm_2d`], [`crate::ops::linear_2d`]; composed of candle ops
+//! elsewhere), dropout draws from a seeded ChaCha generator (training is reproducible from the
+//! seed).
 
 use std::sync::{Arc, Mutex};
 
@@ -23,10 +25,12 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tens
         .ok_or_else(|| LinedetError::Input("linear on a scalar".into()))?;
     let rows = x.elem_count() / in_dim.max(1);
     let out_dim = weight.dim(0)?;
-    let y = x.reshape((rows, in_dim))?.matmul(&weight.t()?)?;
+    let x2 = x.reshape((rows, in_dim))?;
     let y = match bias {
-        Some(b) => y.broadcast_add(b)?,
-        None => y,
+        // One op with its own backward (crate::ops::linear_2d) on the CPU.
+        Some(b) if x.device().is_cpu() => crate::ops::linear_2d(&x2, weight, b)?,
+        Some(b) => x2.matmul(&weight.t()?)?.broadcast_add(b)?,
+        None => x2.matmul(&weight.t()?)?,
     };
     let mut out_dims = dims;
     if let Some(last) = out_dims.last_mut() {
@@ -91,8 +95,9 @@ impl Module for Linear {
     }
 }
 
-/// Layer normalisation over the last axis (`torch.nn.LayerNorm`, eps 1e-5), composed of
-/// mean / variance / affine ops so that input, weight and bias all get gradients.
+/// Layer normalisation over the last axis (`torch.nn.LayerNorm`, eps 1e-5): on the CPU one op
+/// with its own backward ([`crate::ops::layer_norm_2d`]), elsewhere composed of mean /
+/// variance / affine ops; input, weight and bias all get gradients.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Tensor,
@@ -117,6 +122,18 @@ impl LayerNorm {
 
     /// Normalises `[..., dim]` over its last axis.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.device().is_cpu() && x.rank() > 0 {
+            // One op with its own backward (crate::ops::layer_norm_2d).
+            let d = x.dim(D::Minus1)?;
+            let rows = x.elem_count() / d.max(1);
+            let y = crate::ops::layer_norm_2d(
+                &x.reshape((rows, d))?,
+                &self.weight,
+                &self.bias,
+                self.eps,
+            )?;
+            return Ok(y.reshape(x.shape())?);
+        }
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;

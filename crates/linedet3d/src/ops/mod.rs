@@ -4,10 +4,12 @@
 //! backward pass. See `docs/backbone.md` for tests and timings.
 
 mod conv;
+mod dense;
 mod matmul;
 mod pool;
 mod winograd;
 
 pub use conv::{conv2d, conv2d_fused, ConvEpilogue};
+pub use dense::{layer_norm_2d, linear_2d};
 pub use pool::max_pool2d_3x3_s2_p1;
 pub use winograd::{conv3x3_winograd, winograd_pays, WinogradWeights};
