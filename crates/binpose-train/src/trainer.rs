@@ -486,23 +486,17 @@ impl Trainer {
                 );
                 let x = batch.input_tensor(&device)?;
                 let shards = rayon::current_num_threads().min(batch.batch).max(1);
-                let (grads, losses) = if shards == 1 {
-                    dropout.reseed(step_seed)?;
-                    let out = detector.forward(&x, true)?;
-                    let losses = criterion.compute(&layer_outputs(&out), &batch.targets)?;
-                    (losses.total.backward()?, losses)
-                } else {
-                    sharded_step(
-                        &detector,
-                        &criterion,
-                        &x,
-                        &batch.targets,
-                        shards,
-                        &train_vars,
-                        net_cfg.num_queries,
-                        step_seed,
-                    )?
-                };
+                let (grads, losses) = batch_step(
+                    &detector,
+                    &dropout,
+                    &criterion,
+                    &x,
+                    &batch.targets,
+                    shards,
+                    &train_vars,
+                    net_cfg.num_queries,
+                    step_seed,
+                )?;
                 if !losses.total_value.is_finite() {
                     return Err(TrainError::NonFiniteLoss {
                         stage: stage.stage,
@@ -642,7 +636,34 @@ pub fn train(
     Trainer::new(cfg, opts)?.run(hooks)
 }
 
-/// The criterion's input: the last decoder layer first, then the auxiliary layers in order.
+/// One step's gradients and loss terms: the whole batch as one graph on one shard (its
+/// dropout reseeded from `step_seed`), else [`sharded_step`].
+#[allow(clippy::too_many_arguments)]
+fn batch_step(
+    detector: &Detector,
+    dropout: &DropoutRng,
+    criterion: &SetCriterion,
+    x: &Tensor,
+    targets: &[hungarian_loss::Target],
+    shards: usize,
+    vars: &[candle_core::Var],
+    queries: usize,
+    step_seed: u64,
+) -> Result<(
+    candle_core::backprop::GradStore,
+    hungarian_loss::LossBreakdown,
+)> {
+    if shards > 1 {
+        return sharded_step(
+            detector, criterion, x, targets, shards, vars, queries, step_seed,
+        );
+    }
+    dropout.reseed(step_seed)?;
+    let out = detector.forward(x, true)?;
+    let losses = criterion.compute(&layer_outputs(&out), targets)?;
+    Ok((losses.total.backward()?, losses))
+}
+
 /// One step's gradients with the batch split into `shards` that run forward, loss and
 /// backward at the same time (`linedet3d::parallel`): each shard's loss is scaled to its share
 /// of the batch's loss, so the summed gradients are the batch's (up to rounding); each shard
@@ -696,6 +717,7 @@ fn sharded_step(
     Ok((grads, merged))
 }
 
+/// The criterion's input: the last decoder layer first, then the auxiliary layers in order.
 fn layer_outputs(out: &linedet3d::LetrOutput) -> Vec<(Tensor, Tensor)> {
     std::iter::once((out.pred_logits.clone(), out.pred_lines.clone()))
         .chain(
@@ -1093,25 +1115,18 @@ mod tests {
             let batch = crate::data::make_batch(&mut sources, &plan, 0).unwrap();
             let x = batch.input_tensor(&Device::Cpu).unwrap();
             let criterion = SetCriterion::new(cfg.loss_for(&cfg.stages[0])).unwrap();
-            let (g, loss) = if shards == 1 {
-                let out = detector.forward(&x, true).unwrap();
-                let l = criterion
-                    .compute(&layer_outputs(&out), &batch.targets)
-                    .unwrap();
-                (l.total.backward().unwrap(), l)
-            } else {
-                sharded_step(
-                    &detector,
-                    &criterion,
-                    &x,
-                    &batch.targets,
-                    shards,
-                    &vars,
-                    net.num_queries,
-                    11,
-                )
-                .unwrap()
-            };
+            let (g, loss) = batch_step(
+                &detector,
+                &rng,
+                &criterion,
+                &x,
+                &batch.targets,
+                shards,
+                &vars,
+                net.num_queries,
+                11,
+            )
+            .unwrap();
             let flat: Vec<f32> = vars
                 .iter()
                 .flat_map(|v| {
