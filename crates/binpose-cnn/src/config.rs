@@ -63,6 +63,19 @@ impl CnnConfig {
         }
     }
 
+    /// The smallest network of the CPU preset's shape, for tests and smoke runs: width 4, two
+    /// stages, heads 8 / 4, 32 x 24 input.
+    pub fn tiny() -> Self {
+        Self {
+            backbone_width: 4,
+            num_stages: 2,
+            head_hidden: [8, 4],
+            input_width: 32,
+            input_height: 24,
+            ..Self::cpu()
+        }
+    }
+
     /// The backbone's configuration: every stage trained (there are no pretrained weights at
     /// these widths), batch norm frozen at its initial identity statistics.
     pub fn backbone_config(&self) -> BackboneConfig {

@@ -34,20 +34,3 @@ pub use estimator::{default_model_dir, CnnEstimator};
 pub use eval::PoseMetrics;
 pub use model::{CnnNet, CnnOutput};
 pub use train::{train, CnnEpochRecord, CnnProgress, CnnTrainConfig, CnnTrainSummary};
-
-#[cfg(test)]
-pub(crate) mod test_support {
-    use crate::config::CnnConfig;
-
-    /// A tiny network for tests: width 4, two stages, heads 8/4, 32 x 24 input.
-    pub(crate) fn tiny_config() -> CnnConfig {
-        CnnConfig {
-            backbone_width: 4,
-            num_stages: 2,
-            head_hidden: [8, 4],
-            input_width: 32,
-            input_height: 24,
-            ..CnnConfig::cpu()
-        }
-    }
-}

@@ -161,13 +161,12 @@ impl CnnNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::tiny_config;
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
     #[test]
     fn output_shapes_and_key_names() {
-        let cfg = tiny_config();
+        let cfg = CnnConfig::tiny();
         let vm = VarMap::new();
         let vb = binpose_train::init::seeded_var_builder(&vm, 1, DType::F32, &Device::Cpu);
         let net = CnnNet::new(&cfg, vb).unwrap();

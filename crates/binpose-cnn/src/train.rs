@@ -767,7 +767,6 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::tiny_config;
 
     fn fixed_batch(cfg: &CnnConfig, n: usize, seed: u64) -> PoseBatch {
         use rand::{Rng, SeedableRng};
@@ -798,7 +797,7 @@ mod tests {
     fn tiny_train_config() -> CnnTrainConfig {
         CnnTrainConfig {
             preset: "custom".into(),
-            network: tiny_config(),
+            network: CnnConfig::tiny(),
             ..CnnTrainConfig::cpu()
         }
     }

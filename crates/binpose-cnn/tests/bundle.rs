@@ -7,17 +7,6 @@ use binpose_cnn::bundle::{build_network, save_bundle, CnnCard, TrainingRecord, C
 use binpose_cnn::{CnnConfig, CnnError, CnnEstimator};
 use candle_core::{Device, Tensor};
 
-fn tiny() -> CnnConfig {
-    CnnConfig {
-        backbone_width: 4,
-        num_stages: 2,
-        head_hidden: [8, 4],
-        input_width: 32,
-        input_height: 24,
-        ..CnnConfig::cpu()
-    }
-}
-
 fn card(cfg: CnnConfig) -> CnnCard {
     CnnCard {
         format: CNN_FORMAT.into(),
@@ -49,7 +38,7 @@ fn scan() -> StructuredCloud {
 #[test]
 fn save_load_round_trip_gives_identical_outputs() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny();
+    let cfg = CnnConfig::tiny();
     let (net, varmap) = build_network(&cfg, 11, &Device::Cpu).unwrap();
     let c = card(cfg);
     save_bundle(dir.path(), &c, &varmap).unwrap();
@@ -82,8 +71,8 @@ fn save_load_round_trip_gives_identical_outputs() {
 #[test]
 fn bad_input_is_an_error_not_a_panic() {
     let dir = tempfile::tempdir().unwrap();
-    let (_, varmap) = build_network(&tiny(), 1, &Device::Cpu).unwrap();
-    save_bundle(dir.path(), &card(tiny()), &varmap).unwrap();
+    let (_, varmap) = build_network(&CnnConfig::tiny(), 1, &Device::Cpu).unwrap();
+    save_bundle(dir.path(), &card(CnnConfig::tiny()), &varmap).unwrap();
     let est = CnnEstimator::load(dir.path()).unwrap();
     let empty = StructuredCloud::zeros(40, 30);
     assert!(matches!(est.estimate(&empty), Err(CnnError::Input(_))));
@@ -96,7 +85,7 @@ fn bad_input_is_an_error_not_a_panic() {
 #[test]
 fn load_errors_name_the_file_and_the_problem() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny();
+    let cfg = CnnConfig::tiny();
     let (_, varmap) = build_network(&cfg, 2, &Device::Cpu).unwrap();
     save_bundle(dir.path(), &card(cfg), &varmap).unwrap();
 

@@ -10,14 +10,7 @@ use binpose_train::LrSchedule;
 fn tiny_run(epochs: usize) -> CnnTrainConfig {
     CnnTrainConfig {
         preset: "custom".into(),
-        network: CnnConfig {
-            backbone_width: 4,
-            num_stages: 2,
-            head_hidden: [8, 4],
-            input_width: 32,
-            input_height: 24,
-            ..CnnConfig::cpu()
-        },
+        network: CnnConfig::tiny(),
         schedule: LrSchedule::Constant,
         epochs,
         samples_per_epoch: 8,
