@@ -11,7 +11,7 @@ use binpose::model::default_model_dir;
 use binpose::pipeline::SolverKind;
 
 use crate::defaults::DEFAULT_DATASET_DIR;
-use crate::eval::{split_of, write_file};
+use crate::eval::write_file;
 
 /// Arguments of `cargo xtask compare`.
 ///
@@ -23,16 +23,8 @@ use crate::eval::{split_of, write_file};
 /// it, and the per-scan CSV of every method.
 #[derive(clap::Args)]
 pub struct CompareArgs {
-    /// Split to run.
-    #[arg(long, default_value = "test", value_parser = ["train", "val", "test"])]
-    pub split: String,
-    /// dataset.json of a dataset in the published layout (default: the synthetic dataset under
-    /// data/synth, generated if absent).
-    #[arg(long, requires = "lines_dir")]
-    pub dataset: Option<PathBuf>,
-    /// Folder of the bin_NNN.txt line annotations (with --dataset).
-    #[arg(long)]
-    pub lines_dir: Option<PathBuf>,
+    #[command(flatten)]
+    pub data: crate::eval::DataArgs,
     /// LeTR 3D bundle (default: fixtures/models/letr3d-cpu).
     #[arg(long)]
     pub model: Option<PathBuf>,
@@ -74,14 +66,9 @@ fn git_commit() -> Option<String> {
 
 /// Runs `cargo xtask compare`.
 pub fn run(args: CompareArgs) -> Result<()> {
-    let split = split_of(&args.split);
-    let default_data = args.dataset.is_none();
-    let (dataset, json) =
-        crate::eval::open_dataset(args.dataset.as_deref(), args.lines_dir.as_deref())?;
+    let default_data = args.data.dataset.is_none();
+    let (dataset, json, split) = args.data.open()?;
     let n = dataset.len(split);
-    if n == 0 {
-        anyhow::bail!("{}: the {} split is empty", json.display(), args.split);
-    }
     // Load everything first: a missing bundle fails before minutes of work.
     let letr_model = args.model.clone().unwrap_or_else(default_model_dir);
     let (cnn_dir, cnn) = crate::methods::load_cnn(args.cnn_model.as_deref())?;
@@ -153,10 +140,11 @@ pub fn run(args: CompareArgs) -> Result<()> {
         .cloned()
         .collect();
     write_method_cdf_plots(&all, &out_dir, &format!("{stem}-cdf"))?;
-    let csv_dir = args
-        .csv_dir
-        .clone()
-        .unwrap_or_else(|| crate::repo_root().join("target/compare").join(&args.split));
+    let csv_dir = args.csv_dir.clone().unwrap_or_else(|| {
+        crate::repo_root()
+            .join("target/compare")
+            .join(&args.data.split)
+    });
     std::fs::create_dir_all(&csv_dir).with_context(|| format!("creating {}", csv_dir.display()))?;
     write_file(&csv_dir.join("scans.csv"), &method_csv(&all))?;
 
@@ -168,7 +156,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
         format!("`{}`", json.display())
     };
     let md = markdown(&MarkdownInput {
-        split: &args.split,
+        split: &args.data.split,
         n,
         scenes: count_scenes(&all),
         dataset: &dataset_text,

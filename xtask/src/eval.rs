@@ -52,16 +52,8 @@ pub enum SolverChoice {
 /// failures with their reason, counted and never averaged into the errors.
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// Split to evaluate.
-    #[arg(long, default_value = "test", value_parser = ["train", "val", "test"])]
-    pub split: String,
-    /// dataset.json of a dataset in the published layout (default: the synthetic dataset under
-    /// data/synth, generated if absent).
-    #[arg(long, requires = "lines_dir")]
-    pub dataset: Option<PathBuf>,
-    /// Folder of the bin_NNN.txt line annotations (with --dataset).
-    #[arg(long)]
-    pub lines_dir: Option<PathBuf>,
+    #[command(flatten)]
+    pub data: DataArgs,
     /// Method to evaluate.
     #[arg(long, value_enum, default_value_t = MethodChoice::Letr)]
     pub method: MethodChoice,
@@ -85,7 +77,7 @@ pub struct EvalArgs {
     pub out: Option<PathBuf>,
 }
 
-pub(crate) fn split_of(name: &str) -> Split {
+fn split_of(name: &str) -> Split {
     match name {
         "train" => Split::Train,
         "val" => Split::Val,
@@ -93,12 +85,37 @@ pub(crate) fn split_of(name: &str) -> Split {
     }
 }
 
+/// The split and dataset options of `eval` and `compare`.
+#[derive(clap::Args)]
+pub struct DataArgs {
+    /// Split to run.
+    #[arg(long, default_value = "test", value_parser = ["train", "val", "test"])]
+    pub split: String,
+    /// dataset.json of a dataset in the published layout (default: the synthetic dataset under
+    /// data/synth, generated if absent).
+    #[arg(long, requires = "lines_dir")]
+    pub dataset: Option<PathBuf>,
+    /// Folder of the bin_NNN.txt line annotations (with --dataset).
+    #[arg(long)]
+    pub lines_dir: Option<PathBuf>,
+}
+
+impl DataArgs {
+    /// The dataset ([`open_dataset`]), the path of its dataset.json and the split, which must
+    /// hold scans.
+    pub(crate) fn open(&self) -> Result<(Dataset, PathBuf, Split)> {
+        let split = split_of(&self.split);
+        let (dataset, json) = open_dataset(self.dataset.as_deref(), self.lines_dir.as_deref())?;
+        if dataset.len(split) == 0 {
+            anyhow::bail!("{}: the {} split is empty", json.display(), self.split);
+        }
+        Ok((dataset, json, split))
+    }
+}
+
 /// The dataset of `--dataset` / `--lines-dir`, or the default synthetic one (rendered when
 /// absent); also the path of its dataset.json.
-pub(crate) fn open_dataset(
-    dataset: Option<&Path>,
-    lines_dir: Option<&Path>,
-) -> Result<(Dataset, PathBuf)> {
+fn open_dataset(dataset: Option<&Path>, lines_dir: Option<&Path>) -> Result<(Dataset, PathBuf)> {
     let (json, lines) = match (dataset, lines_dir) {
         (Some(d), Some(l)) => (d.to_path_buf(), l.to_path_buf()),
         _ => {
@@ -119,8 +136,7 @@ pub(crate) fn open_dataset(
 
 /// Runs `cargo xtask eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
-    let split = split_of(&args.split);
-    let (dataset, json) = open_dataset(args.dataset.as_deref(), args.lines_dir.as_deref())?;
+    let (dataset, json, split) = args.data.open()?;
     if args.method != MethodChoice::Letr {
         return run_baseline(&args, &dataset, split, &json);
     }
@@ -134,13 +150,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         SolverChoice::All => vec![SolverKind::Paper, SolverKind::Robust, SolverKind::Refined],
     };
     let n = dataset.len(split);
-    if n == 0 {
-        anyhow::bail!("{}: the {} split is empty", json.display(), args.split);
-    }
-    let out_dir = args
-        .out
-        .clone()
-        .unwrap_or_else(|| crate::repo_root().join("target/eval").join(&args.split));
+    let out_dir = args.out.clone().unwrap_or_else(|| {
+        crate::repo_root()
+            .join("target/eval")
+            .join(&args.data.split)
+    });
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
 
     let bar = binpose::progress::bar(
@@ -168,7 +182,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     );
     println!(
         "{} split: {} scans, model {}\n",
-        args.split,
+        args.data.split,
         rep.n,
         model_path.display()
     );
@@ -229,10 +243,6 @@ pub fn run(args: EvalArgs) -> Result<()> {
 
 /// `--method cnn|classic`: the baseline (and its refined variant), report, CSV and CDFs.
 fn run_baseline(args: &EvalArgs, dataset: &Dataset, split: Split, json: &Path) -> Result<()> {
-    let n = dataset.len(split);
-    if n == 0 {
-        anyhow::bail!("{}: the {} split is empty", json.display(), args.split);
-    }
     let out_dir = args.out.clone().unwrap_or_else(|| {
         let name = match args.method {
             MethodChoice::Cnn => "cnn",
@@ -240,7 +250,7 @@ fn run_baseline(args: &EvalArgs, dataset: &Dataset, split: Split, json: &Path) -
         };
         crate::repo_root()
             .join("target/eval")
-            .join(format!("{}-{name}", args.split))
+            .join(format!("{}-{name}", args.data.split))
     });
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let (model, runs) = match args.method {
@@ -257,7 +267,10 @@ fn run_baseline(args: &EvalArgs, dataset: &Dataset, split: Split, json: &Path) -
         ),
     };
     let rep = method_report(&runs, split, &model, &json.display().to_string());
-    println!("{} split: {} scans, model {model}\n", args.split, rep.n);
+    println!(
+        "{} split: {} scans, model {model}\n",
+        args.data.split, rep.n
+    );
     println!("{}", markdown_table(&rep));
     println!("per scene (mean):\n\n{}", markdown_scene_table(&rep));
     for run in &runs {
