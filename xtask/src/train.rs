@@ -30,6 +30,16 @@ pub enum Preset {
     Paper,
 }
 
+impl Preset {
+    /// The preset's name on the command line (and in default output folders).
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Cpu => "cpu",
+            Preset::Paper => "paper",
+        }
+    }
+}
+
 /// Which method `cargo xtask train` trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Method {
@@ -343,14 +353,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&cfg)?);
         return Ok(());
     }
-    let preset = match args.preset {
-        Preset::Cpu => "cpu",
-        Preset::Paper => "paper",
-    };
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| crate::repo_root().join("target/train").join(preset));
+    let out = args.out.clone().unwrap_or_else(|| {
+        crate::repo_root()
+            .join("target/train")
+            .join(args.preset.name())
+    });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
 
     // Validation scans for the pose metrics: the user's dataset's val split, else the default
@@ -394,7 +401,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         config: cfg.network_for(cfg.stages.last().context("no stages")?),
         normalization: summary.normalization,
         training: serde_json::json!({
-            "preset": preset,
+            "preset": args.preset.name(),
             "stages": cfg.stages,
             "batch_size": cfg.batch_size,
             "samples_per_epoch": cfg.data.samples_per_epoch,

@@ -81,14 +81,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&cfg)?);
         return Ok(());
     }
-    let preset = match args.preset {
-        Preset::Cpu => "cpu",
-        Preset::Paper => "paper",
-    };
     let out = args.out.clone().unwrap_or_else(|| {
         crate::repo_root()
             .join("target/train")
-            .join(format!("cnn-{preset}"))
+            .join(format!("cnn-{}", args.preset.name()))
     });
     let bar = binpose::progress::bar(1, "{bar:30} {pos}/{len} steps ({per_sec}, eta {eta}) {msg}");
     let mut on_progress = |p: CnnProgress| match p {
@@ -101,7 +97,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             say(
                 &bar,
                 format!(
-                    "cnn {preset}: epochs {start_epoch}..{epochs}, {steps_per_epoch} steps/epoch, {trainable_params} trainable parameters"
+                    "cnn {}: epochs {start_epoch}..{epochs}, {steps_per_epoch} steps/epoch, {trainable_params} trainable parameters",
+                    args.preset.name()
                 ),
             );
             bar.set_length(steps_per_epoch as u64);
