@@ -195,7 +195,7 @@ struct ConvBn {
     padding: usize,
     /// Winograd-transformed weights (batch-norm scale folded in), set by
     /// [`Backbone::prepare_inference`] for a 3x3 stride-1 convolution; shared by clones.
-    winograd: Arc<OnceLock<Arc<WinogradWeights>>>,
+    winograd: Arc<OnceLock<WinogradWeights>>,
 }
 
 /// torchvision's ResNet initialisation: Kaiming normal, fan-out, ReLU gain.
@@ -240,9 +240,9 @@ impl ConvBn {
     fn prepare_inference(&self) -> Result<()> {
         if self.is_winograd_shape() && self.winograd.get().is_none() {
             let (scale, _) = self.bn.scale_shift()?;
-            let ww = WinogradWeights::from_tensor(&self.weight.detach(), Some(&scale))?;
+            let ww = WinogradWeights::from_tensor(&self.weight, Some(&scale))?;
             // A concurrent caller may have set it first: same values.
-            let _ = self.winograd.set(Arc::new(ww));
+            let _ = self.winograd.set(ww);
         }
         Ok(())
     }
@@ -262,17 +262,17 @@ impl ConvBn {
             };
             let prepared = self.winograd.get();
             if winograd_pays(c_in, self.weight.dim(0)?, h, w, prepared.is_some()) {
+                let per_call;
                 let ww = match prepared {
-                    Some(ww) => ww.clone(),
+                    Some(ww) => ww,
                     // Weights that may still change (a model in training): transform per call.
-                    None => Arc::new(WinogradWeights::from_tensor(
-                        &self.weight.detach(),
-                        Some(&scale),
-                    )?),
+                    None => {
+                        per_call = WinogradWeights::from_tensor(&self.weight, Some(&scale))?;
+                        &per_call
+                    }
                 };
-                let x = x.detach();
-                let residual = residual.map(Tensor::detach);
-                return conv3x3_winograd(&x, &ww, Some(&shift), residual.as_ref(), relu);
+                // The result is a new tensor without a graph, as `train == false` asks.
+                return conv3x3_winograd(x, ww, Some(&shift), residual, relu);
             }
         }
         let epi = ConvEpilogue {

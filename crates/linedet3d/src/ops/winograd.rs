@@ -102,16 +102,6 @@ impl WinogradWeights {
             });
         Ok(Self { c_out, c_in, u })
     }
-
-    /// Output channels.
-    pub fn c_out(&self) -> usize {
-        self.c_out
-    }
-
-    /// Input channels.
-    pub fn c_in(&self) -> usize {
-        self.c_in
-    }
 }
 
 /// `o = Bᵀ d` along six rows, element-wise over `n` elements.
