@@ -971,9 +971,15 @@ impl CustomOp3 for ConvOp {
     }
 }
 
-fn check_input(t: &Tensor, dtype: DType, what: &str) -> Result<()> {
+/// `t` is an f32 or f64 CPU tensor of `dtype` (the op's input type), else an error naming
+/// `what` (e.g. "conv2d: weight").
+pub(crate) fn check_input(t: &Tensor, dtype: DType, what: &str) -> Result<()> {
     if !matches!(t.dtype(), DType::F32 | DType::F64) || t.dtype() != dtype || !t.device().is_cpu() {
-        bail!("conv2d: {what} must be an f32 or f64 CPU tensor of the input's dtype, got {:?} on {:?}", t.dtype(), t.device());
+        bail!(
+            "{what} must be an f32 or f64 CPU tensor of the input's dtype, got {:?} on {:?}",
+            t.dtype(),
+            t.device()
+        );
     }
     Ok(())
 }
@@ -986,8 +992,8 @@ fn run(
     padding: usize,
     epi: &ConvEpilogue,
 ) -> Result<Tensor> {
-    check_input(x, x.dtype(), "input")?;
-    check_input(weight, x.dtype(), "weight")?;
+    check_input(x, x.dtype(), "conv2d: input")?;
+    check_input(weight, x.dtype(), "conv2d: weight")?;
     let g = ConvGeom::new(x.dims(), weight.dims(), stride, padding)?;
     check_len(&epi.scale, g.c_out, "scale")?;
     check_len(&epi.shift, g.c_out, "shift")?;
@@ -1002,7 +1008,7 @@ fn run(
     match extra {
         None => x.apply_op2(&weight, op),
         Some((e, kind)) => {
-            check_input(e, x.dtype(), "bias/residual")?;
+            check_input(e, x.dtype(), "conv2d: bias/residual")?;
             let want: Shape = match kind {
                 Extra::Bias => Shape::from(g.c_out),
                 Extra::Residual => g.out_shape(),

@@ -9,9 +9,9 @@
 //! (`docs/performance.md`). Here forward and backward are matrix products on the op's own
 //! buffers and one pass per row.
 
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
-use super::conv::{cpu_slice, with_slice};
+use super::conv::{check_input, cpu_slice, with_slice};
 use super::matmul::{gemm_threads, sgemm, Elem, MatRef};
 
 /// Products of at least this many multiply-adds use every thread of the rayon pool when
@@ -190,25 +190,12 @@ impl RowOp for LinearOp {
     }
 }
 
-fn check_cpu(t: &Tensor, dtype: DType, what: &str) -> Result<()> {
-    if t.dtype() != dtype || !matches!(t.dtype(), DType::F32 | DType::F64) {
-        bail!(
-            "{what}: expected {dtype:?} (f32 or f64), got {:?}",
-            t.dtype()
-        );
-    }
-    if !matches!(&*t.storage_and_layout().0, Storage::Cpu(_)) {
-        bail!("{what}: only CPU tensors are supported");
-    }
-    Ok(())
-}
-
 /// `x Wᵀ + b` for `x`: `[rows, in]`, `weight`: `[out, in]`, `bias`: `[out]` (f32 or f64 on the
 /// CPU), differentiable in all three.
 pub fn linear_2d(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    check_cpu(x, x.dtype(), "linear input")?;
-    check_cpu(weight, x.dtype(), "linear weight")?;
-    check_cpu(bias, x.dtype(), "linear bias")?;
+    check_input(x, x.dtype(), "linear input")?;
+    check_input(weight, x.dtype(), "linear weight")?;
+    check_input(bias, x.dtype(), "linear bias")?;
     let (rows, in_dim) = x.dims2()?;
     let out = weight.dim(0)?;
     x.contiguous()?.apply_op3(
@@ -313,9 +300,9 @@ impl RowOp for LayerNormOp {
 /// Layer norm over the last axis of `x`: `[rows, d]`, `weight` and `bias` `[d]` (f32 or f64
 /// on the CPU), differentiable in all three; biased variance and `eps` as `torch.nn.LayerNorm`.
 pub fn layer_norm_2d(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    check_cpu(x, x.dtype(), "layer norm input")?;
-    check_cpu(weight, x.dtype(), "layer norm weight")?;
-    check_cpu(bias, x.dtype(), "layer norm bias")?;
+    check_input(x, x.dtype(), "layer norm input")?;
+    check_input(weight, x.dtype(), "layer norm weight")?;
+    check_input(bias, x.dtype(), "layer norm bias")?;
     let (rows, d) = x.dims2()?;
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
