@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 use crate::loss::{
     check_layer, loss_labels, loss_labels_focal, loss_lines, num_targets_normaliser, scalar_value,
 };
-use crate::matcher::{HungarianMatcher, Matching};
+use crate::matcher::{l1, swap_endpoints, HungarianMatcher, Matching};
 use crate::target::Target;
 
 /// Loss and matching configuration, with the reference's argument names and defaults.
@@ -31,6 +31,12 @@ pub struct LossConfig {
     pub focal_gamma: f64,
     /// Add the losses of every earlier decoder layer. Default true.
     pub aux_loss: bool,
+    /// Compare segments in whichever endpoint order is closer, in the matching cost and in
+    /// the L1 loss (the smaller of the two orders, per pair). The pose procedure does not
+    /// depend on endpoint order, and a ground truth whose endpoints swap at a convention's
+    /// boundary (the bin turned 180 degrees) otherwise trains the network to hedge between
+    /// the two orders. Default false (the reference's fixed order).
+    pub endpoint_order_invariant: bool,
 }
 
 impl Default for LossConfig {
@@ -43,6 +49,7 @@ impl Default for LossConfig {
             focal: false,
             focal_gamma: 2.0,
             aux_loss: true,
+            endpoint_order_invariant: false,
         }
     }
 }
@@ -135,7 +142,8 @@ impl SetCriterion {
     /// A criterion for a validated `config`.
     pub fn new(config: LossConfig) -> Result<Self> {
         config.validate()?;
-        let matcher = HungarianMatcher::new(config.set_cost_class, config.set_cost_line)?;
+        let matcher = HungarianMatcher::new(config.set_cost_class, config.set_cost_line)?
+            .with_order_invariant(config.endpoint_order_invariant);
         Ok(Self { config, matcher })
     }
 
@@ -247,7 +255,12 @@ impl SetCriterion {
             } else {
                 loss_labels(logits, &matches, self.config.eos_coef)?
             };
-            let line = loss_lines(lines, targets, &matches, num_targets)?;
+            let line = if self.config.endpoint_order_invariant {
+                let oriented = orient_targets(lines, targets, &matches)?;
+                loss_lines(lines, &oriented, &matches, num_targets)?
+            } else {
+                loss_lines(lines, targets, &matches, num_targets)?
+            };
             let ce = if scale.ce == 1.0 {
                 ce
             } else {
@@ -286,6 +299,40 @@ impl SetCriterion {
             matches: all_matches,
         })
     }
+}
+
+/// The targets with each matched segment's endpoints in the order closer (L1) to its
+/// prediction, so that the fixed-order L1 of [`loss_lines`] is the smaller of the two orders.
+/// The choice is made on detached values; `min(a, b)` has the gradient of the branch taken,
+/// so this is the order-invariant loss and its exact gradient.
+fn orient_targets(
+    pred_lines: &Tensor,
+    targets: &[Target],
+    matches: &[Matching],
+) -> Result<Vec<Target>> {
+    let q = pred_lines.dim(1)?;
+    let values = pred_lines
+        .detach()
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let mut out = targets.to_vec();
+    for (batch, (matching, target)) in matches.iter().zip(out.iter_mut()).enumerate() {
+        for &(query, t) in matching {
+            let start = (batch * q + query) * 6;
+            let (Some(pred), Some(line)) = (values.get(start..start + 6), target.lines.get_mut(t))
+            else {
+                continue;
+            };
+            let mut p = [0.0f32; 6];
+            p.copy_from_slice(pred);
+            let swapped = swap_endpoints(line);
+            if l1(&p, &swapped) < l1(&p, line) {
+                *line = swapped;
+            }
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -369,6 +416,47 @@ mod tests {
             ..LossConfig::default()
         })
         .is_err());
+    }
+
+    /// Swapped ground-truth endpoints give the same matching and loss (and gradient) with the
+    /// order-invariant option, and a different loss without it.
+    #[test]
+    fn swapped_endpoints_change_the_loss_only_in_the_fixed_order() {
+        let targets = vec![
+            Target::new(vec![
+                [0.1, 0.2, 0.3, 0.9, 0.8, 0.7],
+                [0.5, -0.4, 0.2, -0.3, 0.6, 0.1],
+            ]),
+            Target::new(vec![[-0.6, 0.1, 0.4, 0.2, 0.2, -0.5]]),
+        ];
+        let swapped: Vec<Target> = targets
+            .iter()
+            .map(|t| Target::new(t.lines.iter().map(swap_endpoints).collect()))
+            .collect();
+        let (lg, ln) = layer(0.7, 2, 4);
+        let ln = candle_core::Var::from_tensor(&ln).unwrap();
+        let outputs = [(lg, ln.as_tensor().clone())];
+        let run = |invariant: bool, t: &[Target]| {
+            let c = SetCriterion::new(LossConfig {
+                endpoint_order_invariant: invariant,
+                ..LossConfig::default()
+            })
+            .unwrap();
+            let out = c.compute(&outputs, t).unwrap();
+            let g = out.total.backward().unwrap();
+            let grad = g.get(ln.as_tensor()).unwrap().flatten_all().unwrap();
+            (out.total_value, out.matches, grad.to_vec1::<f32>().unwrap())
+        };
+        let (a, ma, ga) = run(true, &targets);
+        let (b, mb, gb) = run(true, &swapped);
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        assert_eq!(ma, mb);
+        assert_eq!(ga, gb);
+        let (fa, _, _) = run(false, &targets);
+        let (fb, _, _) = run(false, &swapped);
+        assert!((fa - fb).abs() > 0.1, "fixed order: {fa} vs {fb}");
+        // The invariant loss is never above the fixed one.
+        assert!(a <= fa + 1e-6 && a <= fb + 1e-6);
     }
 
     #[test]

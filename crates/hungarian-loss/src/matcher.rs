@@ -23,6 +23,9 @@ pub struct HungarianMatcher {
     pub cost_class: f64,
     /// Weight of the L1 line cost (`set_cost_line`, reference default 5).
     pub cost_line: f64,
+    /// Compare a segment with a target in whichever endpoint order is closer (the smaller
+    /// of the two L1 distances) instead of the fixed order. Off by default (the reference).
+    pub order_invariant: bool,
 }
 
 impl Default for HungarianMatcher {
@@ -30,6 +33,7 @@ impl Default for HungarianMatcher {
         Self {
             cost_class: 1.0,
             cost_line: 5.0,
+            order_invariant: false,
         }
     }
 }
@@ -50,7 +54,28 @@ impl HungarianMatcher {
         Ok(Self {
             cost_class,
             cost_line,
+            order_invariant: false,
         })
+    }
+
+    /// The same matcher comparing segments in either endpoint order (see
+    /// [`HungarianMatcher::order_invariant`]).
+    pub fn with_order_invariant(self, order_invariant: bool) -> Self {
+        Self {
+            order_invariant,
+            ..self
+        }
+    }
+
+    /// The L1 distance of a predicted segment to a target segment under this matcher's
+    /// endpoint-order rule.
+    pub fn line_distance(&self, line: &[f32; 6], target: &[f32; 6]) -> f64 {
+        let fixed = l1(line, target);
+        if self.order_invariant {
+            fixed.min(l1(line, &swap_endpoints(target)))
+        } else {
+            fixed
+        }
     }
 
     /// The `[Q, T]` cost matrix of one batch element.
@@ -74,12 +99,8 @@ impl HungarianMatcher {
         for (logit, line) in logits.iter().zip(lines) {
             let p_line = line_probability(logit);
             for t in &target.lines {
-                let l1: f64 = line
-                    .iter()
-                    .zip(t)
-                    .map(|(&a, &b)| (f64::from(a) - f64::from(b)).abs())
-                    .sum();
-                values.push(self.cost_line * l1 - self.cost_class * p_line);
+                values
+                    .push(self.cost_line * self.line_distance(line, t) - self.cost_class * p_line);
             }
         }
         CostMatrix::new(queries, targets, values)
@@ -126,6 +147,19 @@ impl HungarianMatcher {
             })
             .collect()
     }
+}
+
+/// The L1 distance over the six coordinates, in f64 (`torch.cdist(p=1)`).
+pub(crate) fn l1(a: &[f32; 6], b: &[f32; 6]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (f64::from(x) - f64::from(y)).abs())
+        .sum()
+}
+
+/// The segment with its two endpoints exchanged.
+pub fn swap_endpoints(line: &[f32; 6]) -> [f32; 6] {
+    [line[3], line[4], line[5], line[0], line[1], line[2]]
 }
 
 /// Softmax probability of class 0 ("line") from the two logits, computed stably in f64.
@@ -277,6 +311,33 @@ mod tests {
             .unwrap();
         assert_eq!(ok[0], vec![]);
         assert_eq!(ok[1].len(), 1);
+    }
+
+    #[test]
+    fn swapped_endpoints_match_the_same_with_the_invariant_cost_only() {
+        let target = Target::new(vec![
+            [0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 1.0, 1.0, 0.0],
+        ]);
+        let near = |l: &[f32; 6]| l.map(|v| v + 0.01);
+        let forward = vec![near(&target.lines[0]), near(&target.lines[1])];
+        let reversed: Vec<_> = forward.iter().map(swap_endpoints).collect();
+        let logits = vec![[1.0, -1.0]; 2];
+        let fixed = HungarianMatcher::default();
+        let inv = fixed.with_order_invariant(true);
+        let cf = fixed.cost_matrix(&logits, &forward, &target).unwrap();
+        let ci = inv.cost_matrix(&logits, &reversed, &target).unwrap();
+        let cr = fixed.cost_matrix(&logits, &reversed, &target).unwrap();
+        // Invariant cost of the reversed segments == fixed cost of the forward ones.
+        for (q, t) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+            assert!((cf.get(q, t).unwrap() - ci.get(q, t).unwrap()).abs() < 1e-9);
+        }
+        // The fixed order sees a large distance for the reversed segment.
+        assert!(cr.get(0, 0).unwrap() > cf.get(0, 0).unwrap() + 5.0);
+        assert_eq!(
+            inv.match_sample(&logits, &reversed, &target).unwrap(),
+            fixed.match_sample(&logits, &forward, &target).unwrap()
+        );
     }
 
     #[test]
