@@ -4,6 +4,13 @@
 //! (as the reference's `normalize_xyz` does). Segments `[x1, y1, z1, x2, y2, z2]` use the same
 //! constants per coordinate, and [`Normalization::denormalize_segment`] maps network outputs
 //! back to millimetres (`s * std + mean`), as the reference's pose code does.
+//!
+//! With per-scan centring ([`Normalization::centre_scale_mm`]) the constants are those of each
+//! scan: the mean is the per-axis median of the scan's valid points (as the network sees them,
+//! after resizing) and every std is the fixed scale, so the network regresses offsets of a
+//! few hundred millimetres around the scan instead of absolute positions spread over a metre.
+//! [`Normalization::resolve`] gives a scan's own constants; the writers here resolve by
+//! themselves and return what they used, which is what maps the network's segments back.
 
 use crate::cloud::{is_valid_point, StructuredCloud};
 use crate::error::CloudError;
@@ -18,6 +25,11 @@ pub struct Normalization {
     /// Standard deviation `[x, y, z]` in mm, each > 0.
     #[serde(alias = "stds")]
     pub std_mm: [f64; 3],
+    /// Per-scan centring: when set, each scan is normalised with its own constants, mean the
+    /// median valid point and std this scale in mm (see [`Normalization::resolve`]); `mean_mm`
+    /// and `std_mm` are then only the training data's statistics, for information.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub centre_scale_mm: Option<f64>,
 }
 
 /// The reference's constants (`bin_catalog.json`, `reference_normalisation`): per-channel mean
@@ -38,6 +50,7 @@ impl Normalization {
         Self {
             mean_mm: REFERENCE_MEAN_MM,
             std_mm: REFERENCE_STD_MM,
+            centre_scale_mm: None,
         }
     }
 
@@ -46,6 +59,7 @@ impl Normalization {
         Self {
             mean_mm: [0.0; 3],
             std_mm: [1.0; 3],
+            centre_scale_mm: None,
         }
     }
 
@@ -58,7 +72,61 @@ impl Normalization {
                 "normalisation needs finite means and positive stds, got {mean_mm:?} / {std_mm:?}"
             )));
         }
-        Ok(Self { mean_mm, std_mm })
+        Ok(Self {
+            mean_mm,
+            std_mm,
+            centre_scale_mm: None,
+        })
+    }
+
+    /// The same statistics with per-scan centring at `scale_mm` (`None`: global constants).
+    pub fn with_centring(self, scale_mm: Option<f64>) -> Result<Self, CloudError> {
+        if let Some(s) = scale_mm {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(CloudError::InvalidArgument(format!(
+                    "the centring scale must be a positive number of mm, got {s}"
+                )));
+            }
+        }
+        Ok(Self {
+            centre_scale_mm: scale_mm,
+            ..self
+        })
+    }
+
+    /// Checks a value read from a file (as [`Normalization::new`], plus the centring scale).
+    pub fn checked(&self) -> Result<Self, CloudError> {
+        Self::new(self.mean_mm, self.std_mm)?.with_centring(self.centre_scale_mm)
+    }
+
+    /// The constants to normalise a scan of these `points` with: `self` without centring,
+    /// else mean = the per-axis median of the valid points and std = the centring scale (the
+    /// result has no centring). An error when centring and no point is valid.
+    pub fn resolve(&self, points: &[[f32; 3]]) -> Result<Self, CloudError> {
+        let Some(scale) = self.centre_scale_mm else {
+            return Ok(*self);
+        };
+        let valid: Vec<[f32; 3]> = points
+            .iter()
+            .filter(|p| is_valid_point(p))
+            .copied()
+            .collect();
+        if valid.is_empty() {
+            return Err(CloudError::InvalidArgument(
+                "per-scan centring needs at least one valid point".into(),
+            ));
+        }
+        let mut axis = vec![0f32; valid.len()];
+        let mut centre = [0f64; 3];
+        for (k, c) in centre.iter_mut().enumerate() {
+            for (a, p) in axis.iter_mut().zip(&valid) {
+                *a = p[k];
+            }
+            let mid = axis.len() / 2;
+            let (_, m, _) = axis.select_nth_unstable_by(mid, f32::total_cmp);
+            *c = f64::from(*m);
+        }
+        Self::new(centre, [scale; 3])
     }
 
     /// Mean and (sample, `n - 1`) standard deviation per channel over the valid points of
@@ -100,6 +168,17 @@ impl Normalization {
     /// Normalises a whole cloud into a channel-first buffer `[3, H, W]` (`out.len() == 3 * H *
     /// W`): `out[c * H * W + row * W + col]`.
     pub fn write_chw(&self, cloud: &StructuredCloud, out: &mut [f32]) -> Result<(), CloudError> {
+        self.write_chw_resolved(cloud, out).map(|_| ())
+    }
+
+    /// [`Normalization::write_chw`] with the scan's own constants ([`Normalization::resolve`]);
+    /// returns them (what maps the network's segments for this scan back to mm).
+    pub fn write_chw_resolved(
+        &self,
+        cloud: &StructuredCloud,
+        out: &mut [f32],
+    ) -> Result<Self, CloudError> {
+        let norm = self.resolve(cloud.points())?;
         let n = cloud.len();
         if out.len() != 3 * n {
             return Err(CloudError::InvalidArgument(format!(
@@ -113,14 +192,14 @@ impl Normalization {
         let (xs, rest) = out.split_at_mut(n);
         let (ys, zs) = rest.split_at_mut(n);
         for (i, p) in cloud.points().iter().enumerate() {
-            let q = self.normalize_point(p);
+            let q = norm.normalize_point(p);
             if let (Some(x), Some(y), Some(z)) = (xs.get_mut(i), ys.get_mut(i), zs.get_mut(i)) {
                 *x = q[0];
                 *y = q[1];
                 *z = q[2];
             }
         }
-        Ok(())
+        Ok(norm)
     }
 
     /// [`Normalization::write_chw`] into a new `[3, H, W]` vector.
@@ -143,6 +222,20 @@ impl Normalization {
         scratch: &mut Vec<[f32; 3]>,
         out: &mut [f32],
     ) -> Result<FitGeometry, CloudError> {
+        self.fit_normalize_resolved(cloud, target_width, target_height, scratch, out)
+            .map(|(g, _)| g)
+    }
+
+    /// [`Normalization::fit_normalize_into`] with the resized scan's own constants
+    /// ([`Normalization::resolve`]); returns them with the geometry.
+    pub fn fit_normalize_resolved(
+        &self,
+        cloud: &StructuredCloud,
+        target_width: usize,
+        target_height: usize,
+        scratch: &mut Vec<[f32; 3]>,
+        out: &mut [f32],
+    ) -> Result<(FitGeometry, Self), CloudError> {
         let geom = fit_geometry(cloud.width(), cloud.height(), target_width, target_height)?;
         let n = crate::cloud::check_grid_size(target_width, target_height, "resize target")?;
         if out.len() != 3 * n {
@@ -164,15 +257,16 @@ impl Normalization {
             geom.pad_top,
             geom.pad_left,
         )?;
+        let norm = self.resolve(scratch)?;
         let (xs, rest) = out.split_at_mut(n);
         let (ys, zs) = rest.split_at_mut(n);
         for (((p, x), y), z) in scratch.iter().zip(xs).zip(ys).zip(zs) {
-            let q = self.normalize_point(p);
+            let q = norm.normalize_point(p);
             *x = q[0];
             *y = q[1];
             *z = q[2];
         }
-        Ok(geom)
+        Ok((geom, norm))
     }
 }
 
@@ -228,6 +322,52 @@ impl NormalizationAccumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn centring_uses_the_median_valid_point_and_the_scale() {
+        let n = Normalization::reference()
+            .with_centring(Some(250.0))
+            .unwrap();
+        let points = [
+            [0.0, 0.0, 0.0],
+            [10.0, -5.0, 1000.0],
+            [30.0, 5.0, 1200.0],
+            [20.0, 50.0, 900.0],
+            [f32::NAN, 1.0, 1.0],
+        ];
+        let r = n.resolve(&points).unwrap();
+        assert_eq!(r.mean_mm, [20.0, 5.0, 1000.0]);
+        assert_eq!(r.std_mm, [250.0; 3]);
+        assert_eq!(r.centre_scale_mm, None);
+        assert_eq!(r.normalize_point(&[270.0, 5.0, 750.0]), [1.0, 0.0, -1.0]);
+        // Shifting the scan shifts the centre: the normalised input does not change.
+        let shifted: Vec<[f32; 3]> = points
+            .iter()
+            .map(|p| {
+                if is_valid_point(p) {
+                    [p[0] + 100.0, p[1], p[2] + 300.0]
+                } else {
+                    *p
+                }
+            })
+            .collect();
+        let rs = n.resolve(&shifted).unwrap();
+        assert_eq!(rs.mean_mm, [120.0, 5.0, 1300.0]);
+        assert!(n.resolve(&[[0.0; 3]]).is_err());
+        assert!(Normalization::reference().with_centring(Some(0.0)).is_err());
+        assert!(Normalization::reference()
+            .with_centring(Some(f64::NAN))
+            .is_err());
+        // Without centring, resolve is the identity.
+        let g = Normalization::reference();
+        assert_eq!(g.resolve(&points).unwrap(), g);
+        // The JSON form keeps the field only when set.
+        let text = serde_json::to_string(&g).unwrap();
+        assert!(!text.contains("centre"));
+        let back: Normalization =
+            serde_json::from_str(&serde_json::to_string(&n).unwrap()).unwrap();
+        assert_eq!(back, n);
+    }
 
     #[test]
     fn missing_points_stay_zero_and_segments_invert() {
