@@ -80,6 +80,7 @@ impl CnnConfig {
     /// these widths), batch norm frozen at its initial identity statistics.
     pub fn backbone_config(&self) -> BackboneConfig {
         BackboneConfig {
+            norm: linedet3d::backbone::BackboneNorm::Frozen,
             kind: self.backbone,
             base_width: self.backbone_width,
             num_stages: self.num_stages,

@@ -113,6 +113,7 @@ struct Case {
 
 fn r18(width: usize, stages: usize) -> BackboneConfig {
     BackboneConfig {
+        norm: linedet3d::backbone::BackboneNorm::Frozen,
         kind: ResNetKind::ResNet18,
         base_width: width,
         num_stages: stages,

@@ -8,20 +8,42 @@
 //! `layer1.0.downsample.1.*`, ... (no `fc`). The batch-norm tensors are loaded but never
 //! trained; each frozen batch norm is applied as a per-channel affine fused into the
 //! convolution before it (see [`crate::ops::conv2d_fused`]).
+//!
+//! For a backbone trained from scratch ([`BackboneNorm::Batch`]) the batch norms train: in
+//! training each normalises with its batch's statistics (per channel over batch, height and
+//! width) and learns its weight and bias; in inference it uses the running statistics, as
+//! PyTorch's `BatchNorm2d` in eval mode, fused into the convolution like the frozen one. The
+//! running statistics are not a momentum average of the training steps (whose shards run in
+//! parallel, in no fixed order) but population statistics of fixed calibration batches
+//! measured after training steps ([`Backbone::calibrate_batch_norm`], "precise BN"), so a run
+//! stays reproducible. State-dict keys stay torchvision's.
 
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use candle_core::{bail, DType, Result, Tensor, D};
 use candle_nn::{init, Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::ops::{
-    conv2d_fused, conv3x3_winograd, max_pool2d_3x3_s2_p1, winograd_pays, ConvEpilogue,
-    WinogradWeights,
+    batch_norm_nchw, conv2d_fused, conv3x3_winograd, max_pool2d_3x3_s2_p1, winograd_pays,
+    ConvEpilogue, WinogradWeights,
 };
 
 /// The frozen batch norm's epsilon (DETR's `FrozenBatchNorm2d`).
 pub const FROZEN_BN_EPS: f32 = 1e-5;
+
+/// How the backbone's batch norms behave.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackboneNorm {
+    /// DETR's `FrozenBatchNorm2d`: fixed per-channel affine from loaded buffers (identity when
+    /// nothing is loaded). For pretrained checkpoints.
+    #[default]
+    Frozen,
+    /// Trainable batch norm: batch statistics in training, running statistics (set by
+    /// calibration) in inference. For backbones trained from scratch.
+    Batch,
+}
 
 /// Output stride of each stage relative to the input (`layer1` .. `layer4`).
 const STAGE_STRIDES: [usize; 4] = [4, 8, 16, 32];
@@ -91,6 +113,9 @@ pub struct BackboneConfig {
     /// 2 is DETR's choice (`layer2`-`layer4` trained); 0 trains everything; a value above
     /// `num_stages` freezes the whole backbone.
     pub train_from_stage: usize,
+    /// Frozen or trainable batch norms.
+    #[serde(default)]
+    pub norm: BackboneNorm,
 }
 
 impl BackboneConfig {
@@ -101,6 +126,7 @@ impl BackboneConfig {
             base_width: 64,
             num_stages: 4,
             train_from_stage: 2,
+            norm: BackboneNorm::Frozen,
         }
     }
 
@@ -135,29 +161,124 @@ impl BackboneConfig {
     }
 }
 
-/// DETR's `FrozenBatchNorm2d`: `y = x * scale + shift`, `scale = w / sqrt(rv + eps)`,
-/// `shift = b - rm * scale`. The four `[C]` tensors are buffers: loaded, never trained.
+/// Per-channel sums of a calibration pass (f64).
+#[derive(Clone, Debug, Default)]
+struct BnCalibration {
+    count: f64,
+    sum: Vec<f64>,
+    sum_sq: Vec<f64>,
+}
+
+/// A batch norm. In inference (and always when frozen, DETR's `FrozenBatchNorm2d`):
+/// `y = x * scale + shift`, `scale = w / sqrt(rv + eps)`, `shift = b - rm * scale`, fused into
+/// the convolution. Trainable ([`BackboneNorm::Batch`]): in training `y = (x - mean_B) /
+/// sqrt(var_B + eps) * w + b` with the batch's biased statistics, `w` and `b` variables.
 #[derive(Clone, Debug)]
 struct FrozenBatchNorm {
     weight: Tensor,
     bias: Tensor,
     running_mean: Tensor,
     running_var: Tensor,
+    /// The trainable weight and bias (variables) when the norm trains.
+    trainable: Option<(Tensor, Tensor)>,
+    /// The running-statistics variables, written by calibration.
+    running_vars: Option<(candle_core::Var, candle_core::Var)>,
+    /// Sums of the calibration pass in progress (`None`: not calibrating); shared by clones.
+    calibration: Arc<Mutex<Option<BnCalibration>>>,
 }
 
 impl FrozenBatchNorm {
-    fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(channels: usize, vb: VarBuilder, trainable: bool) -> Result<Self> {
         let get = |name: &str, value: f64| -> Result<Tensor> {
-            Ok(vb
-                .get_with_hints(channels, name, Init::Const(value))?
-                .detach())
+            vb.get_with_hints(channels, name, Init::Const(value))
+        };
+        let (w, b, rm, rv) = (
+            get("weight", 1.0)?,
+            get("bias", 0.0)?,
+            get("running_mean", 0.0)?,
+            get("running_var", 1.0)?,
+        );
+        let running_vars = if trainable && rm.is_variable() && rv.is_variable() {
+            Some((
+                candle_core::Var::from_tensor(&rm)?,
+                candle_core::Var::from_tensor(&rv)?,
+            ))
+        } else {
+            None
         };
         Ok(Self {
-            weight: get("weight", 1.0)?,
-            bias: get("bias", 0.0)?,
-            running_mean: get("running_mean", 0.0)?,
-            running_var: get("running_var", 1.0)?,
+            trainable: trainable.then(|| (w.clone(), b.clone())),
+            weight: w.detach(),
+            bias: b.detach(),
+            running_mean: rm.detach(),
+            running_var: rv.detach(),
+            running_vars,
+            calibration: Arc::default(),
         })
+    }
+
+    /// Training (or calibration) batch norm of `y` `[B, C, H, W]` with the batch's statistics
+    /// ([`crate::ops::batch_norm_nchw`]); a calibration pass also adds them to its sums.
+    fn forward_batch_stats(&self, y: &Tensor, train: bool) -> Result<Tensor> {
+        if let Ok(mut guard) = self.calibration.lock() {
+            if let Some(acc) = guard.as_mut() {
+                let c = y.dim(1)?;
+                let n = (y.elem_count() / c.max(1)) as f64;
+                let v = y.detach().to_dtype(DType::F64)?;
+                let sum: Vec<f64> = v.sum_keepdim((0, 2, 3))?.flatten_all()?.to_vec1()?;
+                let sum_sq: Vec<f64> = v.sqr()?.sum_keepdim((0, 2, 3))?.flatten_all()?.to_vec1()?;
+                acc.sum.resize(c, 0.0);
+                acc.sum_sq.resize(c, 0.0);
+                for k in 0..c {
+                    acc.sum[k] += sum[k];
+                    acc.sum_sq[k] += sum_sq[k];
+                }
+                acc.count += n;
+            }
+        }
+        let (w, b) = match (&self.trainable, train) {
+            (Some((w, b)), true) => (w.clone(), b.clone()),
+            _ => (self.weight.clone(), self.bias.clone()),
+        };
+        let dt = y.dtype();
+        batch_norm_nchw(y, &w.to_dtype(dt)?, &b.to_dtype(dt)?, 1e-5)
+    }
+
+    fn start_calibration(&self) -> Result<()> {
+        let mut g = self
+            .calibration
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("batch-norm calibration lock poisoned".into()))?;
+        *g = Some(BnCalibration::default());
+        Ok(())
+    }
+
+    /// Ends a calibration pass: the population mean and (unbiased) variance become the
+    /// running statistics.
+    fn finish_calibration(&self) -> Result<()> {
+        let acc = self
+            .calibration
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("batch-norm calibration lock poisoned".into()))?
+            .take();
+        let (Some(acc), Some((rm, rv))) = (acc, &self.running_vars) else {
+            return Ok(());
+        };
+        if acc.count < 2.0 {
+            bail!("batch-norm calibration saw no data");
+        }
+        let mean: Vec<f64> = acc.sum.iter().map(|s| s / acc.count).collect();
+        let var: Vec<f64> = acc
+            .sum_sq
+            .iter()
+            .zip(&mean)
+            .map(|(s2, m)| ((s2 / acc.count - m * m).max(0.0)) * acc.count / (acc.count - 1.0))
+            .collect();
+        let dev = rm.device();
+        let dtype = rm.dtype();
+        rm.set(&Tensor::new(mean, dev)?.to_dtype(dtype)?)?;
+        rv.set(&Tensor::new(var, dev)?.to_dtype(dtype)?)?;
+        Ok(())
     }
 
     /// `(scale, shift)` per channel, read from the current buffer values.
@@ -213,6 +334,7 @@ impl ConvBn {
         kernel: usize,
         stride: usize,
         trainable: bool,
+        norm: BackboneNorm,
         conv_vb: VarBuilder,
         bn_vb: VarBuilder,
     ) -> Result<Self> {
@@ -220,7 +342,7 @@ impl ConvBn {
         let weight = if trainable { weight } else { weight.detach() };
         Ok(Self {
             weight,
-            bn: FrozenBatchNorm::new(c_out, bn_vb)?,
+            bn: FrozenBatchNorm::new(c_out, bn_vb, trainable && norm == BackboneNorm::Batch)?,
             stride,
             padding: kernel / 2,
             winograd: Arc::default(),
@@ -255,6 +377,15 @@ impl ConvBn {
         relu: bool,
         train: bool,
     ) -> Result<Tensor> {
+        let calibrating = self
+            .bn
+            .calibration
+            .lock()
+            .map(|g| g.is_some())
+            .unwrap_or(false);
+        if (train && self.bn.trainable.is_some()) || calibrating {
+            return self.forward_batch_stats(x, residual, relu, train);
+        }
         let (scale, shift) = self.bn.scale_shift()?;
         if !train && self.is_winograd_shape() {
             let &[_, c_in, h, w] = x.dims() else {
@@ -290,6 +421,38 @@ impl ConvBn {
         conv2d_fused(x, w, residual, self.stride, self.padding, &epi)
     }
 
+    /// Convolution, batch norm with the batch's statistics, residual, activation: the
+    /// trainable batch norm's training path (and its calibration pass).
+    fn forward_batch_stats(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+        train: bool,
+    ) -> Result<Tensor> {
+        let plain = ConvEpilogue {
+            scale: None,
+            shift: None,
+            relu: false,
+        };
+        let detached;
+        let w = if train {
+            &self.weight
+        } else {
+            detached = self.weight.detach();
+            &detached
+        };
+        let y = conv2d_fused(x, w, None, self.stride, self.padding, &plain)?;
+        let mut y = self.bn.forward_batch_stats(&y, train)?;
+        if let Some(r) = residual {
+            y = (y + r)?;
+        }
+        if relu {
+            y = y.relu()?;
+        }
+        Ok(y)
+    }
+
     fn is_trainable(&self) -> bool {
         self.weight.is_variable()
     }
@@ -320,6 +483,7 @@ impl Block {
         planes: usize,
         stride: usize,
         trainable: bool,
+        norm: BackboneNorm,
         vb: VarBuilder,
     ) -> Result<Self> {
         let c_out = planes * kind.expansion();
@@ -331,6 +495,7 @@ impl Block {
                 1,
                 stride,
                 trainable,
+                norm,
                 ds.pp("0"),
                 ds.pp("1"),
             )?)
@@ -344,6 +509,7 @@ impl Block {
                 k,
                 s,
                 trainable,
+                norm,
                 vb.pp(format!("conv{name}")),
                 vb.pp(format!("bn{name}")),
             )
@@ -439,6 +605,7 @@ impl Backbone {
             7,
             2,
             cfg.train_from_stage == 0,
+            cfg.norm,
             vb.pp("conv1"),
             vb.pp("bn1"),
         )?;
@@ -463,6 +630,7 @@ impl Backbone {
                     planes,
                     stride,
                     trainable,
+                    cfg.norm,
                     stage_vb.pp(j),
                 )?);
                 c_in = planes * cfg.kind.expansion();
@@ -515,13 +683,54 @@ impl Backbone {
     /// model whose weights are final: [`crate::Detector::load`] does. Without it, inference
     /// transforms the weights on every call.
     pub fn prepare_inference(&self) -> Result<()> {
-        self.stem.prepare_inference()?;
-        for block in self.stages.iter().flatten() {
-            for conv in block.convs() {
-                conv.prepare_inference()?;
-            }
+        for conv in self.all_convs() {
+            conv.prepare_inference()?;
         }
         Ok(())
+    }
+
+    /// Every convolution of the network, stem first.
+    fn all_convs(&self) -> Vec<&ConvBn> {
+        let mut out = vec![&self.stem];
+        for block in self.stages.iter().flatten() {
+            out.extend(block.convs());
+        }
+        out
+    }
+
+    /// Whether any batch norm trains ([`BackboneNorm::Batch`] on a trained stage).
+    pub fn has_trainable_norm(&self) -> bool {
+        self.all_convs().iter().any(|c| c.bn.trainable.is_some())
+    }
+
+    /// Sets the running statistics of every trainable batch norm to the population mean and
+    /// (unbiased) variance of its input over `batches` (each `[B, 3, H, W]`), every layer
+    /// normalising with its batch's statistics as in training ("precise BN"). Frozen batch
+    /// norms are left as they are. Deterministic for given weights and batches.
+    pub fn calibrate_batch_norm(&self, batches: &[Tensor]) -> Result<()> {
+        if !self.has_trainable_norm() || batches.is_empty() {
+            return Ok(());
+        }
+        let convs: Vec<&ConvBn> = self
+            .all_convs()
+            .into_iter()
+            .filter(|c| c.bn.trainable.is_some())
+            .collect();
+        for c in &convs {
+            c.bn.start_calibration()?;
+        }
+        let run = batches
+            .iter()
+            .try_for_each(|x| self.run(&x.detach(), false).map(|_| ()));
+        // Always leave calibration mode, also after an error.
+        let mut finished = Ok(());
+        for c in &convs {
+            let r = c.bn.finish_calibration();
+            if finished.is_ok() {
+                finished = r;
+            }
+        }
+        run.and(finished)
     }
 
     fn run(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {

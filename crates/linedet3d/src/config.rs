@@ -10,7 +10,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::backbone::ResNetKind;
+use crate::backbone::{BackboneNorm, ResNetKind};
 use crate::error::{LinedetError, Result};
 
 /// Configuration of the coarse (`LETR`) and fine (`LETRstack`) models.
@@ -33,6 +33,11 @@ pub struct LetrConfig {
     /// stem and `layer1` stay as pretrained), none otherwise. A backbone trained from scratch
     /// needs `Some(0)`.
     pub backbone_train_from_stage: Option<usize>,
+    /// The backbone's batch norms, this crate's own field: `frozen` (DETR's frozen batch norm,
+    /// for pretrained checkpoints; the default) or `batch` (trainable, batch statistics in
+    /// training and calibrated running statistics in inference, for a backbone trained from
+    /// scratch). Key names are the same either way.
+    pub backbone_norm: BackboneNorm,
     /// Dilation in the last stage (DC5); not supported, must be false.
     pub dilation: bool,
     /// Positional encoding; only `sine` is supported.
@@ -92,6 +97,7 @@ impl Default for LetrConfig {
             num_stages: 4,
             lr_backbone: 1e-5,
             backbone_train_from_stage: None,
+            backbone_norm: BackboneNorm::Frozen,
             dilation: false,
             position_embedding: "sine".to_string(),
             layer1_num: 3,
@@ -135,11 +141,13 @@ impl LetrConfig {
     /// of widths 16/32/64 with the fourth stage dropped (stride 16, 6 x 8 tokens), d = 64,
     /// 2 + 2 layers, FFN 256, 4 heads, 4 queries; the fine stage reads `layer2` (stride 8).
     /// The backbone trains from the stem on (`backbone_train_from_stage: Some(0)`), since
-    /// there is no pretrained network of this width.
+    /// there is no pretrained network of this width, with trainable batch norms
+    /// (`backbone_norm: batch`; a frozen batch norm left at identity is no normalisation).
     /// `docs/presets.md` records the measurements that chose it.
     pub fn cpu() -> Self {
         Self {
             backbone_train_from_stage: Some(0),
+            backbone_norm: BackboneNorm::Batch,
             backbone: "resnet18".to_string(),
             backbone_width: 16,
             num_stages: 3,

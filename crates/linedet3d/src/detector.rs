@@ -6,6 +6,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
+use crate::backbone::BackboneNorm;
 use crate::checkpoint::{strict_var_builder, LoadReport};
 use crate::config::LetrConfig;
 use crate::error::{LinedetError, Result};
@@ -57,11 +58,25 @@ impl Detector {
     /// [`Detector::load`] calls it; call it on a model built otherwise only once its weights
     /// are final, as later changes are then not seen by [`Detector::infer`].
     pub fn prepare_inference(&self) -> Result<()> {
-        let letr = match self {
+        Ok(self.coarse().backbone.prepare_inference()?)
+    }
+
+    /// Sets the running statistics of the backbone's trainable batch norms from `batches`
+    /// (see [`crate::backbone::Backbone::calibrate_batch_norm`]); nothing without them.
+    pub fn calibrate_batch_norm(&self, batches: &[Tensor]) -> Result<()> {
+        Ok(self.coarse().backbone.calibrate_batch_norm(batches)?)
+    }
+
+    /// Whether the backbone has batch norms that train (and need calibration).
+    pub fn has_trainable_norm(&self) -> bool {
+        self.coarse().backbone.has_trainable_norm()
+    }
+
+    fn coarse(&self) -> &crate::letr::Letr {
+        match self {
             Self::Coarse(m) => m,
             Self::Fine(m) => m.coarse(),
-        };
-        Ok(letr.backbone.prepare_inference()?)
+        }
     }
 
     /// 1 for the coarse model, 2 for the fine one.
@@ -159,7 +174,11 @@ pub fn param_groups(varmap: &VarMap, cfg: &LetrConfig, stage: u8) -> Result<Para
             _ => name.as_str(),
         };
         if let Some(body) = local.strip_prefix("backbone.0.body.") {
-            if is_batch_norm(body) {
+            // Trainable batch norms learn their weight and bias; running statistics and
+            // frozen batch norms never get a gradient.
+            let trains_norm = bb.norm == BackboneNorm::Batch
+                && (body.ends_with(".weight") || body.ends_with(".bias"));
+            if is_batch_norm(body) && !trains_norm {
                 continue;
             }
             let stage_index = body
@@ -196,6 +215,7 @@ mod tests {
             enc_layers: 1,
             second_enc_layers: 1,
             backbone_train_from_stage: None,
+            backbone_norm: BackboneNorm::Frozen,
             ..LetrConfig::cpu()
         }
     }
@@ -279,6 +299,13 @@ mod tests {
             .iter()
             .any(|(n, _)| n == "letr.backbone.0.body.conv1.weight"));
         assert!(g.backbone.iter().all(|(n, _)| !n.contains(".bn")));
+        // Trainable batch norms: their weights and biases train, running statistics never.
+        cfg.backbone_norm = BackboneNorm::Batch;
+        let g = param_groups(&vm, &cfg, 2).unwrap();
+        let names: Vec<&String> = g.backbone.iter().map(|(n, _)| n).collect();
+        assert!(names.iter().any(|n| n.ends_with("body.bn1.weight")));
+        assert!(names.iter().any(|n| n.ends_with("downsample.1.bias")));
+        assert!(names.iter().all(|n| !n.contains("running_")));
     }
 
     #[test]

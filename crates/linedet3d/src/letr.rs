@@ -200,6 +200,7 @@ pub fn backbone_config(cfg: &LetrConfig) -> Result<BackboneConfig> {
             None if cfg.lr_backbone > 0.0 => 2,
             None => cfg.num_stages + 1,
         },
+        norm: cfg.backbone_norm,
     })
 }
 

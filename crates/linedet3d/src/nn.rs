@@ -47,7 +47,9 @@ pub struct Linear {
 }
 
 impl Linear {
-    /// Creates the layer under `vb` (keys `weight`, `bias`), PyTorch's default init.
+    /// Creates the layer under `vb` (keys `weight`, `bias`) with candle's default init:
+    /// Kaiming-normal weight (std `sqrt(2 / in)`, not PyTorch's uniform in `+-1/sqrt(in)`),
+    /// bias uniform in `+-1/sqrt(in)`. The shipped models were trained with it.
     pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
         let l = candle_nn::linear(in_dim, out_dim, vb)?;
         let bias = l

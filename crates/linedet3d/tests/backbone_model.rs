@@ -8,7 +8,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
-use linedet3d::backbone::{Backbone, BackboneConfig, ResNetKind};
+use linedet3d::backbone::{Backbone, BackboneConfig, BackboneNorm, ResNetKind};
 
 fn values(n: usize, seed: f32) -> Vec<f32> {
     (0..n)
@@ -131,6 +131,7 @@ fn parameter_names_and_shapes_are_torchvisions() {
         assert_eq!(bb.stage_strides(), vec![4, 8, 16, 32]);
     }
     let cfg = BackboneConfig {
+        norm: BackboneNorm::Frozen,
         kind: ResNetKind::ResNet18,
         base_width: 16,
         num_stages: 3,
@@ -270,6 +271,7 @@ fn forward_matches_candle_reference_on_odd_input_sizes() {
         (ResNetKind::ResNet50, 2, 4),
     ] {
         let cfg = BackboneConfig {
+            norm: BackboneNorm::Frozen,
             kind,
             base_width: width,
             num_stages: stages,
@@ -312,6 +314,18 @@ fn forward_matches_candle_reference_on_odd_input_sizes() {
 /// Central differences of `sum_i sum(f_i * r_i)` against backward, for the input and for a
 /// few elements of every trainable conv weight named in `names`.
 fn check_network_gradients(cfg: &BackboneConfig, dims: &[usize], names: &[&str]) {
+    check_network_gradients_in(cfg, dims, names, false)
+}
+
+/// [`check_network_gradients`]; `batch_stats` evaluates the finite differences with the
+/// training forward pass (trainable batch norms normalise with the batch's statistics, which
+/// depend on the input and the weights).
+fn check_network_gradients_in(
+    cfg: &BackboneConfig,
+    dims: &[usize],
+    names: &[&str],
+    batch_stats: bool,
+) {
     let (vm, bb) = build_dtype(cfg, DType::F64);
     randomise_batch_norms(&vm);
     let x = Var::from_tensor(&tensor(dims, 0.8).to_dtype(DType::F64).unwrap()).unwrap();
@@ -349,7 +363,10 @@ fn check_network_gradients(cfg: &BackboneConfig, dims: &[usize], names: &[&str])
     let grads = loss.backward().unwrap();
     // A directional derivative along a fixed pseudo-random direction v,
     // d/dt L(p + t v) = <dL/dp, v>, checks every element of the gradient at once.
-    let step = 1e-5f64;
+    // Batch statistics centre every pre-activation on zero, so more ReLU kinks lie within a
+    // step of the current point: a smaller step there (the gradient agrees to 1e-9 at 1e-6;
+    // at 1e-5 one kink of the stem is crossed).
+    let step = if batch_stats { 1e-6 } else { 1e-5f64 };
     let probe = |var: &Var, what: &str| {
         let g = grads
             .get(var.as_tensor())
@@ -368,7 +385,12 @@ fn check_network_gradients(cfg: &BackboneConfig, dims: &[usize], names: &[&str])
                 .collect();
             var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap())
                 .unwrap();
-            let l = loss_of(&bb.forward_inference(x.as_tensor()).unwrap());
+            let outs = if batch_stats {
+                bb.forward(&x.as_tensor().detach()).unwrap()
+            } else {
+                bb.forward_inference(x.as_tensor()).unwrap()
+            };
+            let l = loss_of(&outs);
             var.set(&Tensor::from_vec(base.clone(), var.shape(), &Device::Cpu).unwrap())
                 .unwrap();
             l
@@ -399,6 +421,7 @@ fn check_network_gradients(cfg: &BackboneConfig, dims: &[usize], names: &[&str])
 #[test]
 fn basic_block_network_gradients_match_finite_differences() {
     let cfg = BackboneConfig {
+        norm: BackboneNorm::Frozen,
         kind: ResNetKind::ResNet18,
         base_width: 4,
         num_stages: 3,
@@ -418,9 +441,153 @@ fn basic_block_network_gradients_match_finite_differences() {
     );
 }
 
+/// Trainable batch norm: gradients of the input, the convolutions and the batch norms' own
+/// weight and bias through the batch statistics.
+#[test]
+fn batch_norm_network_gradients_match_finite_differences() {
+    let cfg = BackboneConfig {
+        norm: BackboneNorm::Batch,
+        kind: ResNetKind::ResNet18,
+        base_width: 4,
+        num_stages: 2,
+        train_from_stage: 0,
+    };
+    check_network_gradients_in(
+        &cfg,
+        &[2, 3, 21, 26],
+        &[
+            "conv1.weight",
+            "bn1.weight",
+            "bn1.bias",
+            "layer1.0.bn2.weight",
+            "layer1.1.conv2.weight",
+            "layer2.0.downsample.1.weight",
+            "layer2.1.bn1.bias",
+        ],
+        true,
+    );
+}
+
+/// Loads `fixtures/linedet3d/batchnorm_weights.safetensors` (torchvision names) into `vm`.
+fn load_batchnorm_fixture(vm: &VarMap) -> HashMap<String, Tensor> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/linedet3d");
+    let w = candle_core::safetensors::load(dir.join("batchnorm_weights.safetensors"), &Device::Cpu)
+        .unwrap();
+    let data = vm.data().lock().unwrap();
+    assert_eq!(
+        data.len(),
+        w.len(),
+        "fixture and network have the same tensors"
+    );
+    for (k, v) in &w {
+        let var = data
+            .get(&format!("backbone.0.body.{k}"))
+            .unwrap_or_else(|| panic!("network has no {k}"));
+        var.set(v).unwrap();
+    }
+    candle_core::safetensors::load(dir.join("batchnorm_io.safetensors"), &Device::Cpu).unwrap()
+}
+
+/// `BackboneNorm::Batch` against PyTorch's `nn.BatchNorm2d` (`make_batchnorm.py`): eval mode
+/// (running statistics) in inference, train mode (batch statistics) in training.
+#[test]
+fn batch_norm_matches_pytorch_in_eval_and_train_mode() {
+    let cfg = BackboneConfig {
+        norm: BackboneNorm::Batch,
+        kind: ResNetKind::ResNet18,
+        base_width: 4,
+        num_stages: 3,
+        train_from_stage: 0,
+    };
+    let (vm, bb) = build_dtype(&cfg, DType::F64);
+    let io = load_batchnorm_fixture(&vm);
+    let x = &io["input"];
+    let eval = bb.forward_inference(x).unwrap();
+    let train = bb.forward(x).unwrap();
+    for (i, (e, t)) in eval.iter().zip(&train).enumerate() {
+        let (want_e, want_t) = (&io[&format!("eval_l{i}")], &io[&format!("train_l{i}")]);
+        let de = (e - want_e).unwrap().abs().unwrap().max_all().unwrap();
+        let dt = (t - want_t).unwrap().abs().unwrap().max_all().unwrap();
+        let (de, dt) = (
+            de.to_scalar::<f64>().unwrap(),
+            dt.to_scalar::<f64>().unwrap(),
+        );
+        // Inference folds the statistics into a per-channel scale and shift in f32 (as the
+        // frozen batch norm): 1e-6 there, the f64 training path to 1e-9.
+        assert!(
+            de < 1e-6,
+            "stage {i}: eval mode differs from PyTorch by {de}"
+        );
+        assert!(
+            dt < 1e-9,
+            "stage {i}: train mode differs from PyTorch by {dt}"
+        );
+        // The two modes differ: the test tells them apart.
+        let gap = (want_e - want_t).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(gap.to_scalar::<f64>().unwrap() > 1e-2);
+    }
+}
+
+/// Calibration sets the running statistics from the batch statistics: afterwards inference
+/// on the calibration batch gives what training gives (up to the unbiased variance), and
+/// frozen batch norms are not touched.
+#[test]
+fn calibration_makes_inference_follow_the_batch_statistics() {
+    let cfg = BackboneConfig {
+        norm: BackboneNorm::Batch,
+        kind: ResNetKind::ResNet18,
+        base_width: 4,
+        num_stages: 2,
+        train_from_stage: 0,
+    };
+    let (vm, bb) = build(&cfg);
+    // Fixed weights (the default init draws from an unseeded generator).
+    randomise_batch_norms(&vm);
+    assert!(bb.has_trainable_norm());
+    let x = tensor(&[4, 3, 40, 52], 0.3).affine(3.0, 1.0).unwrap();
+    let train = bb.forward(&x).unwrap();
+    // The first stage: 520 values per channel, so the unbiased running variance is within
+    // 0.1% of the batch's biased one.
+    let gap = |a: &[Tensor]| max_rel_diff(&a[0], &train[0]);
+    let before = gap(&bb.forward_inference(&x).unwrap());
+    bb.calibrate_batch_norm(std::slice::from_ref(&x)).unwrap();
+    let after = gap(&bb.forward_inference(&x).unwrap());
+    assert!(
+        before > 0.1,
+        "uncalibrated inference should differ ({before})"
+    );
+    assert!(
+        after < 2e-2,
+        "calibrated inference differs from training by {after}"
+    );
+    let rm = vm.data().lock().unwrap()["backbone.0.body.bn1.running_mean"]
+        .as_tensor()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(rm > 0.0, "running mean was written");
+    // Frozen batch norms ignore calibration.
+    let (vmf, frozen) = build(&BackboneConfig {
+        norm: BackboneNorm::Frozen,
+        ..cfg
+    });
+    assert!(!frozen.has_trainable_norm());
+    let snap = snapshot(&vmf);
+    frozen
+        .calibrate_batch_norm(std::slice::from_ref(&x))
+        .unwrap();
+    for (k, v) in snapshot(&vmf) {
+        assert_eq!(max_rel_diff(&v, &snap[&k]), 0.0, "{k} changed");
+    }
+}
+
 #[test]
 fn bottleneck_network_gradients_match_finite_differences() {
     let cfg = BackboneConfig {
+        norm: BackboneNorm::Frozen,
         kind: ResNetKind::ResNet50,
         base_width: 2,
         num_stages: 2,
@@ -443,6 +610,7 @@ fn bottleneck_network_gradients_match_finite_differences() {
 #[test]
 fn frozen_parts_get_no_gradient_and_do_not_move() {
     let cfg = BackboneConfig {
+        norm: BackboneNorm::Frozen,
         kind: ResNetKind::ResNet18,
         base_width: 4,
         num_stages: 4,

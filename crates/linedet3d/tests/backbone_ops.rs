@@ -505,6 +505,7 @@ fn winograd_inference_matches_the_training_path() {
     use linedet3d::ops::{conv3x3_winograd, winograd_pays, WinogradWeights};
 
     let cfg = BackboneConfig {
+        norm: linedet3d::backbone::BackboneNorm::Frozen,
         kind: ResNetKind::ResNet50,
         base_width: 64,
         num_stages: 2,

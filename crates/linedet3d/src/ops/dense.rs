@@ -1,5 +1,6 @@
 //! The transformer's dense layers as single ops with their own backward pass:
-//! [`linear_2d`] (`x Wᵀ + b`) and [`layer_norm_2d`] (over the last axis).
+//! [`linear_2d`] (`x Wᵀ + b`) and [`layer_norm_2d`] (over the last axis), and the
+//! backbone's training batch norm [`batch_norm_nchw`] (over batch, height and width).
 //!
 //! Composed of candle's primitive ops, a linear layer is a transpose, a product and a
 //! broadcast add, and a layer norm nine ops; their backward passes reduce broadcast
@@ -309,6 +310,146 @@ pub fn layer_norm_2d(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Re
         &bias.contiguous()?,
         Dense(LayerNormOp { rows, d, eps }),
     )
+}
+
+/// Batch norm with the batch's statistics: `x` `[B, C, HW]`, weight and bias `[C]`.
+struct BatchNormOp {
+    batch: usize,
+    channels: usize,
+    plane: usize,
+    eps: f64,
+}
+
+impl BatchNormOp {
+    /// Per channel: mean and `1 / sqrt(var + eps)` over batch and plane (biased variance, as
+    /// PyTorch's training batch norm), accumulated in f64.
+    fn stats<T: Elem>(&self, x: &[T]) -> Vec<(T, T)> {
+        let (c_n, hw) = (self.channels, self.plane.max(1));
+        let n = (self.batch * self.plane).max(1) as f64;
+        (0..c_n)
+            .map(|c| {
+                let (mut s, mut s2) = (0f64, 0f64);
+                for b in 0..self.batch {
+                    let start = (b * c_n + c) * hw;
+                    for v in x.get(start..start + self.plane).unwrap_or(&[]) {
+                        let v = v.to_f64();
+                        s += v;
+                        s2 += v * v;
+                    }
+                }
+                let mean = s / n;
+                let var = (s2 / n - mean * mean).max(0.0);
+                (
+                    T::from_f64(mean),
+                    T::from_f64((var + self.eps).sqrt().recip()),
+                )
+            })
+            .collect()
+    }
+}
+
+impl RowOp for BatchNormOp {
+    const NAME: &'static str = "batch-norm";
+
+    fn shapes(&self) -> [Vec<usize>; 4] {
+        let (b, c, p) = (self.batch, self.channels, self.plane);
+        [vec![b, c, p], vec![c], vec![c], vec![b, c, p]]
+    }
+
+    fn fwd_t<T: Elem>(&self, x: &[T], w: &[T], b: &[T]) -> Result<Vec<T>> {
+        let stats = self.stats(x);
+        let mut y = vec![T::from_f64(0.0); x.len()];
+        let hw = self.plane.max(1);
+        for (i, (yr, xr)) in y.chunks_exact_mut(hw).zip(x.chunks_exact(hw)).enumerate() {
+            let c = i % self.channels.max(1);
+            let ((m, r), (w, b)) = (stats[c], (w[c], b[c]));
+            let (scale, shift) = (r * w, b - m * r * w);
+            for (y, x) in yr.iter_mut().zip(xr) {
+                *y = *x * scale + shift;
+            }
+        }
+        Ok(y)
+    }
+
+    fn bwd_t<T: Elem>(&self, x: &Tensor, w: &Tensor, b: &Tensor, dy: &Tensor) -> Result<Grads3> {
+        let (c_n, hw) = (self.channels, self.plane.max(1));
+        let zero = T::from_f64(0.0);
+        let ws = w.contiguous()?.to_vec1::<T>()?;
+        let n = (self.batch * self.plane).max(1) as f64;
+        let mut dx = vec![zero; self.batch * c_n * self.plane];
+        let (mut dw, mut db) = (vec![0f64; c_n], vec![0f64; c_n]);
+        with_slice::<T, _>(x, "batch norm backward", |xs| {
+            with_slice::<T, _>(dy, "batch norm backward", |gs| {
+                let stats = self.stats(xs);
+                // Per channel: sum(g) and sum(g * xhat), then
+                // dx = rstd * w * (g - sum(g)/n - xhat * sum(g xhat)/n).
+                for (i, (xr, gr)) in xs.chunks_exact(hw).zip(gs.chunks_exact(hw)).enumerate() {
+                    let c = i % c_n.max(1);
+                    let (m, r) = stats[c];
+                    let (mut s1, mut s2) = (0f64, 0f64);
+                    for (x, g) in xr.iter().zip(gr) {
+                        let g = g.to_f64();
+                        s1 += g;
+                        s2 += g * ((*x - m) * r).to_f64();
+                    }
+                    db[c] += s1;
+                    dw[c] += s2;
+                }
+                for (i, ((xr, gr), dxr)) in xs
+                    .chunks_exact(hw)
+                    .zip(gs.chunks_exact(hw))
+                    .zip(dx.chunks_exact_mut(hw))
+                    .enumerate()
+                {
+                    let c = i % c_n.max(1);
+                    let (m, r) = stats[c];
+                    let k = r * ws[c];
+                    let (a1, a2) = (T::from_f64(db[c] / n), T::from_f64(dw[c] / n));
+                    for ((dx, x), g) in dxr.iter_mut().zip(xr).zip(gr) {
+                        *dx = k * (*g - a1 - (*x - m) * r * a2);
+                    }
+                }
+                Ok(())
+            })
+        })?;
+        let dev = x.device();
+        let to_t = |v: Vec<f64>| -> Vec<T> { v.into_iter().map(T::from_f64).collect() };
+        Ok((
+            x.track_op()
+                .then(|| Tensor::from_vec(dx, (self.batch, c_n, self.plane), dev))
+                .transpose()?,
+            w.track_op()
+                .then(|| Tensor::from_vec(to_t(dw), c_n, dev))
+                .transpose()?,
+            b.track_op()
+                .then(|| Tensor::from_vec(to_t(db), c_n, dev))
+                .transpose()?,
+        ))
+    }
+}
+
+/// Training batch norm of `x` `[B, C, H, W]` with the batch's statistics per channel (over
+/// batch, height and width; biased variance and `eps` as `torch.nn.BatchNorm2d` in train
+/// mode), `weight` and `bias` `[C]`; differentiable in all three. f32 or f64 on the CPU.
+pub fn batch_norm_nchw(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    check_input(x, x.dtype(), "batch norm input")?;
+    check_input(weight, x.dtype(), "batch norm weight")?;
+    check_input(bias, x.dtype(), "batch norm bias")?;
+    let (batch, channels, h, w) = x.dims4()?;
+    let y = x
+        .contiguous()?
+        .reshape((batch, channels, h * w))?
+        .apply_op3(
+            &weight.contiguous()?,
+            &bias.contiguous()?,
+            Dense(BatchNormOp {
+                batch,
+                channels,
+                plane: h * w,
+                eps,
+            }),
+        )?;
+    y.reshape((batch, channels, h, w))
 }
 
 #[cfg(test)]

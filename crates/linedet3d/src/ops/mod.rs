@@ -10,6 +10,6 @@ mod pool;
 mod winograd;
 
 pub use conv::{conv2d, conv2d_fused, ConvEpilogue};
-pub use dense::{layer_norm_2d, linear_2d};
+pub use dense::{batch_norm_nchw, layer_norm_2d, linear_2d};
 pub use pool::max_pool2d_3x3_s2_p1;
 pub use winograd::{conv3x3_winograd, winograd_pays, WinogradWeights};
