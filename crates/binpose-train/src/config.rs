@@ -83,6 +83,12 @@ pub struct DataConfig {
     pub normalization_samples: usize,
     /// Fixed validation samples streamed with their own seed (0: no validation loss).
     pub validation_samples: usize,
+    /// Per-scan centring: normalise each sample by its median valid point and this scale in
+    /// mm instead of the global mean and std (`None`: global, as the reference).
+    pub centre_scale_mm: Option<f64>,
+    /// Samples whose batch statistics set the running statistics of trainable batch norms
+    /// after every epoch (fixed, streamed with their own seed, or the first dataset entries).
+    pub bn_calibration_samples: usize,
 }
 
 impl Default for DataConfig {
@@ -97,6 +103,8 @@ impl Default for DataConfig {
             normalization: None,
             normalization_samples: 200,
             validation_samples: 0,
+            centre_scale_mm: None,
+            bn_calibration_samples: 128,
         }
     }
 }
@@ -191,14 +199,25 @@ impl TrainConfig {
     /// samples an epoch. At about 20-25 s an epoch (measured for this network size with
     /// batch 8) the three stages take roughly an hour and a half; the epoch counts are a
     /// starting point to tune with measured learning curves.
+    ///
+    /// The levers measured on the validation split (`docs/training.md`): trainable batch norm
+    /// (the network preset), per-scan centring at 250 mm, the endpoint-order-invariant
+    /// matching and L1 loss, and streamed views that include close ones (camera from 550 mm,
+    /// up to 35% of the rim outside the frame).
     pub fn cpu() -> Self {
         let cosine = |warmup| LrSchedule::WarmupCosine {
             warmup_steps: warmup,
             min_factor: 0.05,
         };
+        let mut synth = SynthConfig::for_size(516, 386);
+        synth.view.distance_mm.0 = 550.0;
+        synth.view.max_rim_outside_fraction = 0.35;
         Self {
             network: LetrConfig::cpu(),
-            loss: LossConfig::default(),
+            loss: LossConfig {
+                endpoint_order_invariant: true,
+                ..LossConfig::default()
+            },
             optimizer: AdamWConfig::default(),
             stages: vec![
                 StageConfig {
@@ -228,8 +247,9 @@ impl TrainConfig {
             freeze_coarse: true,
             seed: 42,
             data: DataConfig {
-                synth: Some(SynthConfig::for_size(516, 386)),
+                synth: Some(synth),
                 validation_samples: 64,
+                centre_scale_mm: Some(250.0),
                 ..DataConfig::default()
             },
             validate_every: 1,
@@ -275,6 +295,13 @@ impl TrainConfig {
             ));
         }
         let d = &self.data;
+        if let Some(s) = d.centre_scale_mm {
+            if !(s.is_finite() && s > 0.0) {
+                return bad(format!(
+                    "centre_scale_mm must be a positive number of mm, got {s}"
+                ));
+            }
+        }
         if d.synth.is_none() && d.dataset.is_none() {
             return bad("no training data: enable the synthetic stream or give a dataset".into());
         }

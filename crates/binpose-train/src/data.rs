@@ -312,12 +312,13 @@ pub fn make_batch(sources: &mut Sources, plan: &BatchPlan, k: usize) -> Result<B
             let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(*seed, &[position]));
             cutout(&mut s.cloud, params, &mut rng);
         }
-        plan.normalization.write_chw(&s.cloud, out)?;
+        // The sample's own constants with per-scan centring (the same for input and targets).
+        let norm = plan.normalization.write_chw_resolved(&s.cloud, out)?;
         let lines = s
             .segments_camera_mm
             .iter()
             .map(|seg| {
-                let n = plan.normalization.normalize_segment(seg);
+                let n = norm.normalize_segment(seg);
                 n.map(|v| v as f32)
             })
             .collect();

@@ -47,6 +47,8 @@ pub mod purpose {
     pub const NORMALIZATION: u64 = 7;
     /// Validation samples.
     pub const VALIDATION: u64 = 8;
+    /// Batch-norm calibration samples.
+    pub const BN_CALIBRATION: u64 = 9;
 }
 
 #[cfg(test)]

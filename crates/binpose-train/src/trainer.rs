@@ -233,9 +233,10 @@ impl Trainer {
         };
         let normalization = match (&resume_from, cfg.data.normalization) {
             (Some(ck), _) => ck.meta.normalization,
-            (None, Some(n)) => n,
+            (None, Some(n)) => n.with_centring(cfg.data.centre_scale_mm)?,
             (None, None) => {
                 compute_normalization(&mut sources, cfg.seed, cfg.data.normalization_samples)?
+                    .with_centring(cfg.data.centre_scale_mm)?
             }
         };
         let pipeline = DataPipeline::spawn(sources, cfg.data.prefetch_batches)?;
@@ -526,6 +527,8 @@ impl Trainer {
                     stage.stage, sums.steps
                 )));
             }
+            // Running statistics of trainable batch norms, before anything runs inference.
+            self.calibrate_batch_norm(&detector)?;
             let validate_now = cfg.validate_every > 0 && (epoch + 1) % cfg.validate_every == 0;
             let val_loss = if validate_now {
                 self.validation_loss(&detector, &criterion)?
@@ -590,6 +593,48 @@ impl Trainer {
         Ok((varmap, trainable_params))
     }
 
+    /// A plan over fixed samples without augmentation, in batches of the training batch size
+    /// (or fewer samples).
+    fn fixed_plan(&self, samples: Vec<SampleRef>) -> BatchPlan {
+        BatchPlan {
+            batch_size: self.cfg.batch_size.min(samples.len()).max(1),
+            samples,
+            cutout: None,
+            normalization: self.normalization,
+            width: self.cfg.network.input_width,
+            height: self.cfg.network.input_height,
+        }
+    }
+
+    /// Sets the running statistics of the detector's trainable batch norms from the fixed
+    /// calibration samples (see [`Detector::calibrate_batch_norm`]); nothing without them.
+    fn calibrate_batch_norm(&self, detector: &Detector) -> Result<()> {
+        let n = self.cfg.data.bn_calibration_samples;
+        if !detector.has_trainable_norm() || n == 0 {
+            return Ok(());
+        }
+        let samples = (0..n)
+            .map(|k| {
+                if self.has_synth {
+                    SampleRef::Synthetic(derive_seed(
+                        self.cfg.seed,
+                        &[purpose::BN_CALIBRATION, k as u64],
+                    ))
+                } else {
+                    SampleRef::Dataset(k % self.dataset_len.max(1))
+                }
+            })
+            .collect();
+        let inputs = self
+            .pipeline
+            .run(self.fixed_plan(samples))?
+            .into_iter()
+            .map(|b| b.and_then(|b| b.input_tensor(&self.opts.device)))
+            .collect::<Result<Vec<_>>>()?;
+        detector.calibrate_batch_norm(&inputs)?;
+        Ok(())
+    }
+
     /// Mean weighted loss over the fixed validation samples (inference mode).
     fn validation_loss(
         &self,
@@ -605,17 +650,8 @@ impl Trainer {
                 SampleRef::Synthetic(derive_seed(self.cfg.seed, &[purpose::VALIDATION, k as u64]))
             })
             .collect();
-        let bs = self.cfg.batch_size.min(n).max(1);
-        let plan = BatchPlan {
-            samples,
-            batch_size: bs,
-            cutout: None,
-            normalization: self.normalization,
-            width: self.cfg.network.input_width,
-            height: self.cfg.network.input_height,
-        };
         let (mut sum, mut count) = (0.0, 0usize);
-        for batch in self.pipeline.run(plan)? {
+        for batch in self.pipeline.run(self.fixed_plan(samples))? {
             let batch = batch?;
             let x = batch.input_tensor(&self.opts.device)?;
             let out = detector.infer(&x)?;
@@ -1084,12 +1120,18 @@ mod tests {
     }
 
     /// The sharded step: its gradients and loss equal the whole batch's (dropout off), and
-    /// with dropout on it is reproducible (each shard has its own dropout stream).
+    /// with dropout on it is reproducible (each shard has its own dropout stream). Frozen
+    /// batch norm: trainable batch norms normalise each shard with its own statistics (as
+    /// batch norm on several GPUs without synchronisation), so there the shards' sum is not
+    /// the whole batch's; with them a run is reproducible for a given shard count, which
+    /// `staged_training_is_deterministic_and_resumes_exactly` (the CPU preset's trainable
+    /// batch norm, per-scan centring and order-invariant loss) checks.
     #[test]
     fn sharded_step_matches_the_whole_batch_and_is_reproducible() {
         let grads_of = |dropout: f64, shards: usize| {
             let mut cfg = tiny_config();
             cfg.network.dropout = dropout;
+            cfg.network.backbone_norm = linedet3d::backbone::BackboneNorm::Frozen;
             let net = cfg.network_for(&cfg.stages[0]);
             let varmap = VarMap::new();
             let vb = seeded_var_builder(&varmap, 3, DType::F32, &Device::Cpu);
