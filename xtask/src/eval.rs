@@ -75,6 +75,10 @@ pub struct EvalArgs {
     /// Output folder for the CSV and pictures (default: target/eval/SPLIT).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Network passes of `--method letr`: 1 (the whole scan) or 2 (then again on the crop
+    /// around the first pass's segments, the zoom pass). Default: the model card's.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub passes: Option<u8>,
 }
 
 fn split_of(name: &str) -> Split {
@@ -142,6 +146,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     let model_path = args.model.clone().unwrap_or_else(default_model_dir);
     let mut est = Estimator::load(&model_path)?;
+    if let Some(p) = args.passes {
+        est.set_zoom(p == 2);
+    }
     let solvers: Vec<SolverKind> = match args.solver {
         SolverChoice::Paper => vec![SolverKind::Paper],
         SolverChoice::Robust => vec![SolverKind::Robust],

@@ -114,6 +114,43 @@ pub struct TrainArgs {
     /// Write the training configuration as JSON and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// The backbone's batch norms: `frozen` (DETR's, identity when trained from scratch) or
+    /// `batch` (trainable; batch statistics in training, calibrated running statistics in
+    /// inference). Default: the preset's.
+    #[arg(long, value_enum)]
+    pub norm: Option<NormArg>,
+    /// Per-scan centring: normalise each scan by its median valid point and this scale (mm)
+    /// instead of the training data's mean and std; 0 turns it off. Default: the preset's.
+    #[arg(long, value_name = "MM")]
+    pub centre_scale_mm: Option<f64>,
+    /// Endpoint-order-invariant matching cost and L1 loss (`on`/`off`). Default: the preset's.
+    #[arg(long, value_name = "on|off")]
+    pub order_invariant: Option<OnOff>,
+    /// Largest fraction of the rim a streamed training view may leave outside the image
+    /// (close views, the frame cutting the rim). Default: the preset's.
+    #[arg(long, value_name = "FRACTION")]
+    pub max_rim_outside: Option<f64>,
+    /// Nearest camera-to-rim distance of streamed training views, mm. Default: the preset's.
+    #[arg(long, value_name = "MM")]
+    pub min_distance_mm: Option<f64>,
+}
+
+/// `--norm`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum NormArg {
+    /// Frozen batch norm (the reference's).
+    Frozen,
+    /// Trainable batch norm.
+    Batch,
+}
+
+/// A switch on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OnOff {
+    /// On.
+    On,
+    /// Off.
+    Off,
 }
 
 /// A validation scan held in memory.
@@ -202,7 +239,7 @@ impl Hooks {
                     &mut scratch,
                     &Device::Cpu,
                 )
-                .and_then(|x| detections_from_input(detector, &x, normalization))
+                .and_then(|(x, norm)| detections_from_input(detector, &x, &norm))
                 .and_then(|d| solve(&d, &v.size, solver, &v.cloud))
                 .and_then(|e| {
                     Ok(pose_metrics::pose_errors(
@@ -321,6 +358,35 @@ fn config(args: &TrainArgs) -> Result<TrainConfig> {
     if let Some(seed) = args.seed {
         cfg.seed = seed;
     }
+    if let Some(norm) = args.norm {
+        cfg.network.backbone_norm = match norm {
+            NormArg::Frozen => linedet3d::backbone::BackboneNorm::Frozen,
+            NormArg::Batch => linedet3d::backbone::BackboneNorm::Batch,
+        };
+    }
+    if let Some(scale) = args.centre_scale_mm {
+        cfg.data.centre_scale_mm = (scale != 0.0).then_some(scale);
+    }
+    if let Some(sw) = args.order_invariant {
+        cfg.loss.endpoint_order_invariant = sw == OnOff::On;
+    }
+    if let Some(synth) = cfg.data.synth.as_mut() {
+        if let Some(f) = args.max_rim_outside {
+            if !(0.0..1.0).contains(&f) {
+                bail!("--max-rim-outside must be in [0, 1), got {f}");
+            }
+            synth.view.max_rim_outside_fraction = f;
+        }
+        if let Some(d) = args.min_distance_mm {
+            if !(d.is_finite() && d > 0.0 && d < synth.view.distance_mm.1) {
+                bail!(
+                    "--min-distance-mm must be positive and below the farthest distance {} mm, got {d}",
+                    synth.view.distance_mm.1
+                );
+            }
+            synth.view.distance_mm.0 = d;
+        }
+    }
     if let Some(ds) = &args.dataset {
         let lines = args
             .lines_dir
@@ -400,12 +466,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
         stage: last_stage,
         config: cfg.network_for(cfg.stages.last().context("no stages")?),
         normalization: summary.normalization,
+        zoom_pass: false,
         training: serde_json::json!({
             "preset": args.preset.name(),
             "stages": cfg.stages,
             "batch_size": cfg.batch_size,
             "samples_per_epoch": cfg.data.samples_per_epoch,
             "seed": cfg.seed,
+            "loss": cfg.loss,
+            "synth_view": cfg.data.synth.as_ref().map(|s| s.view.clone()),
             "epochs_logged": summary.epochs.len(),
             "wall_seconds_this_run": seconds,
             "machine": binpose_train::machine(),

@@ -50,6 +50,18 @@ impl Segment3 {
         nalgebra::center(&self.p1, &self.p2)
     }
 
+    /// Squared distance (mm²) from `q` to the nearest point of the segment.
+    pub fn distance_squared_to_point(&self, q: &Point3<f64>) -> f64 {
+        let d = self.p2 - self.p1;
+        let len2 = d.norm_squared();
+        let t = if len2 > 0.0 {
+            ((q - self.p1).dot(&d) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        (self.p1 + d * t - q).norm_squared()
+    }
+
     /// The same segment with its endpoints swapped.
     pub fn reversed(&self) -> Self {
         Self {

@@ -35,6 +35,10 @@ pub struct ModelCard {
     /// Free-form facts about training (data, epochs, time, machine).
     #[serde(default)]
     pub training: serde_json::Value,
+    /// Run the zoom pass by default (a second pass on the crop around the first pass's
+    /// segments, see `Estimator::set_zoom`); chosen on the validation split.
+    #[serde(default)]
+    pub zoom_pass: bool,
 }
 
 /// Where a bundle's two files are.
@@ -98,7 +102,7 @@ impl ModelCard {
                 self.config.input_height
             );
         }
-        Normalization::new(self.normalization.mean_mm, self.normalization.std_mm)?;
+        self.normalization.checked()?;
         self.config
             .validate(self.stage)
             .map_err(|e| anyhow::anyhow!("configuration: {e}"))?;

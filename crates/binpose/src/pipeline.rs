@@ -90,6 +90,76 @@ pub struct Estimator {
     detector: Detector,
     device: Device,
     scratch: Vec<[f32; 3]>,
+    zoom: bool,
+}
+
+/// Points within this distance (mm) of a first-pass segment mark the zoom pass's crop.
+pub const ZOOM_RADIUS_MM: f64 = 80.0;
+/// The zoom pass's crop grows by this fraction of its size on every side.
+pub const ZOOM_MARGIN: f64 = 0.12;
+
+/// The pixel box `(row0, col0, rows, cols)` around the scan's valid points within
+/// `radius_mm` of any of `segments`, grown by `margin` of its size on each side and clamped to
+/// the image; `None` when no point is that close or the box is (nearly) the whole image.
+pub fn zoom_box(
+    cloud: &StructuredCloud,
+    segments: &[Segment3],
+    radius_mm: f64,
+    margin: f64,
+) -> Option<(usize, usize, usize, usize)> {
+    let (w, h) = (cloud.width(), cloud.height());
+    let r2 = radius_mm * radius_mm;
+    let (mut r0, mut r1, mut c0, mut c1) = (usize::MAX, 0usize, usize::MAX, 0usize);
+    for (i, p) in cloud.points().iter().enumerate() {
+        if !bin_cloud::is_valid_point(p) {
+            continue;
+        }
+        let q = Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        if segments
+            .iter()
+            .any(|s| s.distance_squared_to_point(&q) <= r2)
+        {
+            let (row, col) = (i / w.max(1), i % w.max(1));
+            r0 = r0.min(row);
+            r1 = r1.max(row);
+            c0 = c0.min(col);
+            c1 = c1.max(col);
+        }
+    }
+    if r0 > r1 || c0 > c1 {
+        return None;
+    }
+    let grow = |lo: usize, hi: usize, n: usize| {
+        let pad = ((hi - lo + 1) as f64 * margin).ceil() as usize;
+        (lo.saturating_sub(pad), (hi + pad).min(n - 1))
+    };
+    let (r0, r1) = grow(r0, r1, h);
+    let (c0, c1) = grow(c0, c1, w);
+    let (rows, cols) = (r1 - r0 + 1, c1 - c0 + 1);
+    // A crop of (nearly) the whole frame would repeat the first pass.
+    if rows * cols * 10 >= w * h * 9 || rows < 8 || cols < 8 {
+        return None;
+    }
+    Some((r0, c0, rows, cols))
+}
+
+/// The `rows x cols` part of `cloud` from `(row0, col0)`.
+fn crop(
+    cloud: &StructuredCloud,
+    (row0, col0, rows, cols): (usize, usize, usize, usize),
+) -> Result<StructuredCloud> {
+    let w = cloud.width();
+    let mut pts = Vec::with_capacity(rows * cols);
+    for r in row0..row0 + rows {
+        let start = r * w + col0;
+        pts.extend_from_slice(
+            cloud
+                .points()
+                .get(start..start + cols)
+                .context("zoom crop outside the scan")?,
+        );
+    }
+    Ok(StructuredCloud::new(cols, rows, pts)?)
 }
 
 impl Estimator {
@@ -107,11 +177,13 @@ impl Estimator {
                     paths.card.display()
                 )
             })?;
+        let zoom = card.zoom_pass;
         Ok(Self {
             card,
             detector,
             device,
             scratch: Vec::new(),
+            zoom,
         })
     }
 
@@ -121,8 +193,9 @@ impl Estimator {
     }
 
     /// Resizes (aspect kept, centred zero padding, nearest-exact as the reference) and
-    /// normalises `cloud` into the network input `[1, 3, H, W]`.
-    pub fn input_tensor(&mut self, cloud: &StructuredCloud) -> Result<Tensor> {
+    /// normalises `cloud` into the network input `[1, 3, H, W]`; returns it with the constants
+    /// used (see [`input_tensor`]).
+    pub fn input_tensor(&mut self, cloud: &StructuredCloud) -> Result<(Tensor, Normalization)> {
         let (w, h) = (self.card.config.input_width, self.card.config.input_height);
         input_tensor(
             cloud,
@@ -136,12 +209,40 @@ impl Estimator {
 
     /// Runs the network on a scan: segments in camera-frame mm with their scores.
     pub fn detect(&mut self, cloud: &StructuredCloud) -> Result<Detections> {
-        let x = self.input_tensor(cloud)?;
-        detections_from_input(&self.detector, &x, &self.card.normalization)
+        let first = self.detect_once(cloud)?;
+        if !self.zoom {
+            return Ok(first);
+        }
+        let top: Vec<Segment3> = first.segments().into_iter().take(4).collect();
+        match zoom_box(cloud, &top, ZOOM_RADIUS_MM, ZOOM_MARGIN) {
+            Some(b) => self.detect_once(&crop(cloud, b)?),
+            None => Ok(first),
+        }
+    }
+
+    /// One pass of the network over the whole scan.
+    pub fn detect_once(&mut self, cloud: &StructuredCloud) -> Result<Detections> {
+        let (x, norm) = self.input_tensor(cloud)?;
+        detections_from_input(&self.detector, &x, &norm)
+    }
+
+    /// Turns the zoom pass on or off: a second pass of the network over the part of the scan
+    /// around the first pass's four best segments (points within [`ZOOM_RADIUS_MM`], grown by
+    /// [`ZOOM_MARGIN`]), resized to the network's input, so the rim spans most of it. The
+    /// segments are camera-frame points either way, so nothing maps back.
+    pub fn set_zoom(&mut self, on: bool) {
+        self.zoom = on;
+    }
+
+    /// Whether [`Estimator::detect`] runs the zoom pass.
+    pub fn zoom(&self) -> bool {
+        self.zoom
     }
 }
 
 /// Resizes and normalises `cloud` into a `[1, 3, height, width]` input; `scratch` is reused.
+/// Returns the input and the constants it was normalised with (the scan's own with per-scan
+/// centring), which map the network's segments back to mm.
 pub fn input_tensor(
     cloud: &StructuredCloud,
     normalization: &Normalization,
@@ -149,13 +250,14 @@ pub fn input_tensor(
     height: usize,
     scratch: &mut Vec<[f32; 3]>,
     device: &Device,
-) -> Result<Tensor> {
+) -> Result<(Tensor, Normalization)> {
     if cloud.valid_count() == 0 {
         bail!("the scan has no valid points");
     }
     let mut buf = vec![0f32; 3 * width * height];
-    normalization.fit_normalize_into(cloud, width, height, scratch, &mut buf)?;
-    Ok(Tensor::from_vec(buf, (1, 3, height, width), device)?)
+    let (_, norm) =
+        normalization.fit_normalize_resolved(cloud, width, height, scratch, &mut buf)?;
+    Ok((Tensor::from_vec(buf, (1, 3, height, width), device)?, norm))
 }
 
 /// Runs `detector` on one prepared input `[1, 3, H, W]` and maps its segments back to

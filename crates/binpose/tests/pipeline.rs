@@ -35,6 +35,7 @@ fn write_bundle(dir: &Path, cfg: &LetrConfig) {
         stage: 1,
         config: cfg.clone(),
         normalization: Normalization::new([0.0, 0.0, 1200.0], [300.0, 250.0, 400.0]).unwrap(),
+        zoom_pass: false,
         training: serde_json::Value::Null,
     };
     card.write(&dir.join("model.json")).unwrap();
@@ -64,7 +65,12 @@ fn untrained_bundle_runs_end_to_end() {
     write_bundle(dir.path(), &cfg);
     let mut est = Estimator::load(dir.path()).unwrap();
     let cloud = plane_cloud();
-    let x = est.input_tensor(&cloud).unwrap();
+    let (x, norm) = est.input_tensor(&cloud).unwrap();
+    assert_eq!(
+        norm,
+        est.card().normalization,
+        "no centring: the card's constants"
+    );
     assert_eq!(x.dims(), &[1, 3, 48, 64]);
     let dets = est.detect(&cloud).unwrap();
     assert_eq!(dets.segments_mm.len(), cfg.num_queries);
@@ -78,7 +84,6 @@ fn untrained_bundle_runs_end_to_end() {
         Detector::load(&cfg, 1, &dir.path().join("model.safetensors"), &Device::Cpu).unwrap();
     let raw = det.infer(&x).unwrap();
     let lines: Vec<Vec<f32>> = raw.pred_lines.squeeze(0).unwrap().to_vec2().unwrap();
-    let norm = est.card().normalization;
     for l in &lines {
         let want: Vec<f64> = (0..6)
             .map(|k| l[k] as f64 * norm.std_mm[k % 3] + norm.mean_mm[k % 3])
@@ -139,4 +144,58 @@ fn mismatched_bundle_names_the_problem() {
         Err(e) => format!("{e:#}"),
     };
     assert!(err.contains("nothing"), "{err}");
+}
+
+/// The zoom pass's crop: the pixels whose points lie near the segments, grown by the margin;
+/// nothing when no point is near or the crop would be the whole frame.
+#[test]
+fn zoom_box_frames_the_points_near_the_segments() {
+    use binpose::pipeline::zoom_box;
+    use binpose_geom::Segment3;
+    use nalgebra::Point3;
+    let cloud = plane_cloud();
+    let at = |u: usize, v: usize| {
+        let p = cloud.get(v, u).unwrap();
+        Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+    };
+    // Two segments along rows 40 and 80, columns 50 to 110; the radius is below one pixel's
+    // spacing (about 7.4 mm at 1.1 m), so only those rows' pixels between the ends are near.
+    let segs = [
+        Segment3::new(at(50, 40), at(110, 40)),
+        Segment3::new(at(50, 80), at(110, 80)),
+    ];
+    assert_eq!(zoom_box(&cloud, &segs, 3.0, 0.0), Some((40, 50, 41, 61)));
+    // A margin grows the box on every side (ceil(41 / 2) rows, ceil(61 / 2) columns), within
+    // the image.
+    assert_eq!(zoom_box(&cloud, &segs, 3.0, 0.5), Some((19, 19, 83, 123)));
+    // Grown past the image on every side: clamped to the whole frame, so no crop.
+    assert_eq!(zoom_box(&cloud, &segs, 3.0, 2.0), None);
+    // Far from every point: no box.
+    let far = Segment3::new(
+        Point3::new(0.0, 0.0, 5000.0),
+        Point3::new(10.0, 0.0, 5000.0),
+    );
+    assert!(zoom_box(&cloud, &[far], 20.0, 0.1).is_none());
+    // Segments along the frame's borders: the crop is the whole frame, so none.
+    let border = [
+        Segment3::new(at(0, 0), at(159, 0)),
+        Segment3::new(at(0, 119), at(159, 119)),
+    ];
+    assert!(zoom_box(&cloud, &border, 10.0, 0.0).is_none());
+}
+
+/// The zoom pass runs the network a second time on a crop and still gives segments in mm.
+#[test]
+fn zoom_pass_runs_on_the_crop() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config();
+    write_bundle(dir.path(), &cfg);
+    let mut est = Estimator::load(dir.path()).unwrap();
+    assert!(!est.zoom(), "the card's default is off");
+    let cloud = plane_cloud();
+    let single = est.detect(&cloud).unwrap();
+    est.set_zoom(true);
+    let zoomed = est.detect(&cloud).unwrap();
+    assert_eq!(zoomed.segments_mm.len(), single.segments_mm.len());
+    assert!(zoomed.segments_mm.iter().flatten().all(|v| v.is_finite()));
 }

@@ -49,6 +49,10 @@ pub struct PredictArgs {
     /// Write the cloud with segments and box edges as PLY (a folder in batch mode).
     #[arg(long)]
     pub ply: Option<PathBuf>,
+    /// Network passes: 1 (the whole scan) or 2 (then again on the crop around the first
+    /// pass's segments, the zoom pass). Default: the model card's `zoom_pass`.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub passes: Option<u8>,
 }
 
 #[derive(Serialize)]
@@ -131,6 +135,9 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let size = bin_size(&args)?;
     let model = args.model.clone().unwrap_or_else(default_model_dir);
     let mut est = Estimator::load(&model)?;
+    if let Some(p) = args.passes {
+        est.set_zoom(p == 2);
+    }
     if !args.scan.is_dir() {
         let out = predict_one(&mut est, &args.scan, &size, &args, None)?;
         print_prediction(&out);
