@@ -38,6 +38,13 @@ pub struct SynthArgs {
     /// none.
     #[arg(long, default_value = "rle")]
     pub exr_compression: String,
+    /// Largest fraction of the rim a view may leave outside the image (default 0.15; e.g.
+    /// 0.4 for close views where the frame cuts the rim).
+    #[arg(long, value_name = "FRACTION")]
+    pub max_rim_outside: Option<f64>,
+    /// Camera-to-rim distance range in mm (default 700 1800).
+    #[arg(long, num_args = 2, value_names = ["NEAR", "FAR"])]
+    pub distance_mm: Option<Vec<f64>>,
 }
 
 fn parse_compression(s: &str) -> anyhow::Result<ExrCompression> {
@@ -72,6 +79,21 @@ fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
 /// Runs `cargo xtask synth`.
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     let (w, h) = parse_size(&args.size)?;
+    let mut config = SynthConfig::for_size(w, h);
+    if let Some(f) = args.max_rim_outside {
+        if !(0.0..1.0).contains(&f) {
+            bail!("--max-rim-outside must be in [0, 1), got {f}");
+        }
+        config.view.max_rim_outside_fraction = f;
+    }
+    if let Some(d) = &args.distance_mm {
+        match d.as_slice() {
+            &[near, far] if near.is_finite() && near > 0.0 && far.is_finite() && far > near => {
+                config.view.distance_mm = (near, far);
+            }
+            _ => bail!("--distance-mm needs NEAR FAR in mm with 0 < NEAR < FAR, got {d:?}"),
+        }
+    }
     let spec = DatasetSpec {
         root: args.out.clone(),
         train_scenes: args.scenes,
@@ -79,7 +101,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
         test_scenes: args.test_scenes,
         views_per_scene: args.views,
         seed: args.seed,
-        config: SynthConfig::for_size(w, h),
+        config,
         previews: args.previews,
         exr_compression: parse_compression(&args.exr_compression)?,
     };
