@@ -9,6 +9,25 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+/// Writes a line to standard output and returns the write's error (a closed pipe, a full
+/// device) instead of panicking as `println!` does.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+            .map_err(|e| anyhow::anyhow!("writing to standard output: {e}"))
+    }};
+}
+
+/// Writes a line to standard error, ignoring a failed write (there is nowhere left to report
+/// it) instead of panicking as `eprintln!` does.
+macro_rules! note {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr().lock(), $($arg)*);
+    }};
+}
+
 mod cmd;
 
 use binpose::io;
@@ -45,7 +64,7 @@ fn main() -> ExitCode {
     linedet3d::parallel::configure_threads();
     // A bug must still end in one readable line, not a backtrace.
     std::panic::set_hook(Box::new(|info| {
-        eprintln!("binpose: internal error: {info}");
+        note!("binpose: internal error: {info}");
     }));
     let cli = Cli::parse();
     let result = match cli.command {
@@ -59,7 +78,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             let msg = format!("{e:#}").replace('\n', " ");
-            eprintln!("binpose: error: {msg}");
+            note!("binpose: error: {msg}");
             ExitCode::FAILURE
         }
     }

@@ -16,7 +16,9 @@ pub fn bar(len: u64, template: &str) -> ProgressBar {
 /// logs), so that no line is lost.
 pub fn say(bar: &ProgressBar, line: String) {
     if bar.is_hidden() {
-        eprintln!("{line}");
+        // A failed write to stderr has nowhere to be reported; it must not panic.
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr().lock(), "{line}");
     } else {
         bar.println(line);
     }

@@ -289,3 +289,45 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
     // Without a bin height the command refuses with one line.
     assert_one_line_error(&run(&["predict", scan.to_str().unwrap()]), "bin-height");
 }
+
+/// Standard output on a full device or a closed pipe: one line on stderr and a non-zero exit,
+/// no "failed printing to stdout" panic; with stderr full as well, no abort.
+#[cfg(target_os = "linux")]
+#[test]
+fn unwritable_stdout_is_an_error_not_a_panic() {
+    use std::process::Stdio;
+    let scan = repo().join("fixtures/bin-cloud/opencv_f32_zip.exr");
+    let full = || {
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/full")
+            .unwrap()
+    };
+    for json in [false, true] {
+        let mut cmd = bin();
+        cmd.args(["info", scan.to_str().unwrap()]);
+        if json {
+            cmd.arg("--json");
+        }
+        let out = cmd.stdout(full()).output().unwrap();
+        assert_one_line_error(&out, "writing to standard output");
+        let status = bin()
+            .args(["info", scan.to_str().unwrap()])
+            .stdout(full())
+            .stderr(full())
+            .status()
+            .unwrap();
+        assert_eq!(status.code(), Some(1), "a plain failure, not an abort");
+    }
+    // A reader that closes the pipe at once.
+    let mut child = bin()
+        .args(["info", scan.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}

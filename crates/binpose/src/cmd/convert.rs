@@ -51,7 +51,7 @@ pub fn run(args: ConvertArgs) -> Result<()> {
                 .with_context(|| format!("writing {}", args.output.display()))
         }
     })?;
-    eprintln!(
+    note!(
         "binpose: {} ({} x {}, {} valid points) -> {}",
         args.input.display(),
         cloud.width(),

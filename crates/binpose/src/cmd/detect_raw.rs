@@ -42,14 +42,14 @@ pub fn run(args: DetectRawArgs) -> Result<()> {
         Ok(())
     })?;
     if let Some(s) = summary {
-        eprintln!(
+        note!(
             "binpose: input {:?}, {} queries -> {}",
             s.input_shape,
             s.num_queries,
             args.output.display()
         );
         if !s.load.unexpected.is_empty() {
-            eprintln!(
+            note!(
                 "binpose: {} tensor(s) in the weights were not used (first: {})",
                 s.load.unexpected.len(),
                 s.load.unexpected[0]

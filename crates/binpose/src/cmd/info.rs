@@ -46,27 +46,29 @@ pub fn run(args: InfoArgs) -> Result<()> {
         mean_mm: stats.map(|s| s.mean_mm),
     };
     if args.json {
-        println!("{}", serde_json::to_string(&info)?);
+        out!("{}", serde_json::to_string(&info)?)?;
         return Ok(());
     }
     let total = info.width * info.height;
-    println!("scan        {}", args.scan.display());
-    println!(
+    out!("scan        {}", args.scan.display())?;
+    out!(
         "size        {} x {} ({} pixels)",
-        info.width, info.height, total
-    );
-    println!(
+        info.width,
+        info.height,
+        total
+    )?;
+    out!(
         "valid       {} ({:.1}%)",
         info.valid_points,
         100.0 * info.valid_points as f64 / total.max(1) as f64
-    );
-    println!("NaN/Inf     {} (treated as missing)", info.nan_points);
+    )?;
+    out!("NaN/Inf     {} (treated as missing)", info.nan_points)?;
     let fmt = |v: Option<[f64; 3]>| match v {
         Some([x, y, z]) => format!("x {x:10.2}  y {y:10.2}  z {z:10.2}"),
         None => "-".to_string(),
     };
-    println!("min (mm)    {}", fmt(info.min_mm));
-    println!("max (mm)    {}", fmt(info.max_mm));
-    println!("mean (mm)   {}", fmt(info.mean_mm));
+    out!("min (mm)    {}", fmt(info.min_mm))?;
+    out!("max (mm)    {}", fmt(info.max_mm))?;
+    out!("mean (mm)   {}", fmt(info.mean_mm))?;
     Ok(())
 }

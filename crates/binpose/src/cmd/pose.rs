@@ -58,7 +58,7 @@ pub fn run(args: PoseArgs) -> Result<()> {
         .count();
     let json = serde_json::to_string_pretty(&poses)?;
     write_atomic(&args.output, json.as_bytes())?;
-    eprintln!(
+    note!(
         "binpose: {} case(s), {} solved, {} with errors -> {}",
         cases.cases.len(),
         cases.cases.len() - failed,

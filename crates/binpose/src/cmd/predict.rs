@@ -140,7 +140,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
     }
     if !args.scan.is_dir() {
         let out = predict_one(&mut est, &args.scan, &size, &args, None)?;
-        print_prediction(&out);
+        print_prediction(&out)?;
         return Ok(());
     }
     let scans = scans_in(&args.scan)?;
@@ -178,7 +178,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    eprintln!("binpose: {} scans, {} failed", scans.len(), failures);
+    note!("binpose: {} scans, {} failed", scans.len(), failures);
     if failures == scans.len() {
         bail!("no scan in {} could be processed", args.scan.display());
     }
@@ -273,28 +273,38 @@ fn prediction(scan: &Path, dets: &Detections, e: &Estimate, size: &BinSize) -> P
     }
 }
 
-fn print_prediction(p: &PredictionOut) {
-    println!("scan {}", p.scan);
-    println!("bin -> camera (mm):");
+fn print_prediction(p: &PredictionOut) -> Result<()> {
+    out!("scan {}", p.scan)?;
+    out!("bin -> camera (mm):")?;
     for row in &p.transform {
-        println!(
+        out!(
             "  {:10.6} {:10.6} {:10.6} {:10.2}",
-            row[0], row[1], row[2], row[3]
-        );
+            row[0],
+            row[1],
+            row[2],
+            row[3]
+        )?;
     }
     let [x, y, z] = p.translation_mm;
-    println!("translation_mm  [{x:.2}, {y:.2}, {z:.2}]");
+    out!("translation_mm  [{x:.2}, {y:.2}, {z:.2}]")?;
     let [qw, qx, qy, qz] = p.quaternion_wxyz;
-    println!("quaternion_wxyz [{qw:.6}, {qx:.6}, {qy:.6}, {qz:.6}]");
-    println!("segments (mm, best first):");
+    out!("quaternion_wxyz [{qw:.6}, {qx:.6}, {qy:.6}, {qz:.6}]")?;
+    out!("segments (mm, best first):")?;
     for s in &p.segments {
-        println!(
+        out!(
             "  score {:.3}  [{:8.1} {:8.1} {:8.1}] -> [{:8.1} {:8.1} {:8.1}]",
-            s.score, s.p1_mm[0], s.p1_mm[1], s.p1_mm[2], s.p2_mm[0], s.p2_mm[1], s.p2_mm[2]
-        );
+            s.score,
+            s.p1_mm[0],
+            s.p1_mm[1],
+            s.p1_mm[2],
+            s.p2_mm[0],
+            s.p2_mm[1],
+            s.p2_mm[2]
+        )?;
     }
-    println!("solver {}  residual {:.2} mm", p.solver, p.residual_mm);
+    out!("solver {}  residual {:.2} mm", p.solver, p.residual_mm)?;
     if let Some(note) = &p.note {
-        println!("note: {note}");
+        out!("note: {note}")?;
     }
+    Ok(())
 }
