@@ -14,24 +14,14 @@ use hungarian_loss::{LossConfig, SetCriterion};
 use linedet3d::backbone::BackboneNorm;
 use linedet3d::{param_groups, Detector, DropoutRng, LetrConfig};
 
+mod common;
+
 fn tiny_network(norm: BackboneNorm) -> LetrConfig {
     LetrConfig {
-        backbone: "resnet18".into(),
-        backbone_width: 8,
-        num_stages: 2,
-        layer1_num: 1,
-        layer2_num: 0,
-        enc_layers: 1,
-        dec_layers: 2,
-        dim_feedforward: 32,
         hidden_dim: 32,
-        nheads: 2,
-        num_queries: 4,
         dropout: 0.0,
-        input_height: 24,
-        input_width: 32,
         backbone_norm: norm,
-        ..LetrConfig::cpu()
+        ..common::tiny_network()
     }
 }
 

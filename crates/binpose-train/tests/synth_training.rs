@@ -4,31 +4,9 @@
 use bin_synth::SynthConfig;
 use binpose_train::data::{SampleSource, SynthSource};
 use binpose_train::{LrSchedule, NoHooks, StageConfig, TrainConfig, TrainOptions, Trainer};
-use linedet3d::LetrConfig;
+mod common;
 
-fn tiny_network() -> LetrConfig {
-    LetrConfig {
-        backbone: "resnet18".into(),
-        backbone_width: 8,
-        num_stages: 2,
-        layer1_num: 1,
-        layer2_num: 0,
-        enc_layers: 1,
-        dec_layers: 2,
-        dim_feedforward: 32,
-        hidden_dim: 16,
-        nheads: 2,
-        num_queries: 4,
-        second_enc_layers: 1,
-        second_dec_layers: 2,
-        second_dim_feedforward: 32,
-        second_hidden_dim: 16,
-        second_nheads: 2,
-        input_height: 24,
-        input_width: 32,
-        ..LetrConfig::cpu()
-    }
-}
+use common::tiny_network;
 
 #[test]
 fn synthetic_samples_arrive_at_the_input_size() {

@@ -3,6 +3,8 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use bin_cloud::augment::crop_resize;
+use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
 use binpose_geom::refine::{refine_pose, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
@@ -98,7 +100,7 @@ pub const ZOOM_RADIUS_MM: f64 = 80.0;
 /// The zoom pass's crop grows by this fraction of its size on every side.
 pub const ZOOM_MARGIN: f64 = 0.12;
 
-/// The pixel box `(row0, col0, rows, cols)` around the scan's valid points within
+/// The pixel box around the scan's valid points within
 /// `radius_mm` of any of `segments`, grown by `margin` of its size on each side and clamped to
 /// the image; `None` when no point is that close or the box is (nearly) the whole image.
 pub fn zoom_box(
@@ -106,7 +108,7 @@ pub fn zoom_box(
     segments: &[Segment3],
     radius_mm: f64,
     margin: f64,
-) -> Option<(usize, usize, usize, usize)> {
+) -> Option<Region> {
     let (w, h) = (cloud.width(), cloud.height());
     let r2 = radius_mm * radius_mm;
     let (mut r0, mut r1, mut c0, mut c1) = (usize::MAX, 0usize, usize::MAX, 0usize);
@@ -140,26 +142,12 @@ pub fn zoom_box(
     if rows * cols * 10 >= w * h * 9 || rows < 8 || cols < 8 {
         return None;
     }
-    Some((r0, c0, rows, cols))
-}
-
-/// The `rows x cols` part of `cloud` from `(row0, col0)`.
-fn crop(
-    cloud: &StructuredCloud,
-    (row0, col0, rows, cols): (usize, usize, usize, usize),
-) -> Result<StructuredCloud> {
-    let w = cloud.width();
-    let mut pts = Vec::with_capacity(rows * cols);
-    for r in row0..row0 + rows {
-        let start = r * w + col0;
-        pts.extend_from_slice(
-            cloud
-                .points()
-                .get(start..start + cols)
-                .context("zoom crop outside the scan")?,
-        );
-    }
-    Ok(StructuredCloud::new(cols, rows, pts)?)
+    Some(Region {
+        row: r0,
+        col: c0,
+        height: rows,
+        width: cols,
+    })
 }
 
 impl Estimator {
@@ -215,7 +203,7 @@ impl Estimator {
         }
         let top: Vec<Segment3> = first.segments().into_iter().take(4).collect();
         match zoom_box(cloud, &top, ZOOM_RADIUS_MM, ZOOM_MARGIN) {
-            Some(b) => self.detect_once(&crop(cloud, b)?),
+            Some(r) => self.detect_once(&crop_resize(cloud, r, r.width, r.height)?),
             None => Ok(first),
         }
     }

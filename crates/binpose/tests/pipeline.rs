@@ -150,6 +150,7 @@ fn mismatched_bundle_names_the_problem() {
 /// nothing when no point is near or the crop would be the whole frame.
 #[test]
 fn zoom_box_frames_the_points_near_the_segments() {
+    use bin_cloud::resize::Region;
     use binpose::pipeline::zoom_box;
     use binpose_geom::Segment3;
     use nalgebra::Point3;
@@ -164,10 +165,22 @@ fn zoom_box_frames_the_points_near_the_segments() {
         Segment3::new(at(50, 40), at(110, 40)),
         Segment3::new(at(50, 80), at(110, 80)),
     ];
-    assert_eq!(zoom_box(&cloud, &segs, 3.0, 0.0), Some((40, 50, 41, 61)));
+    let region = |row, col, height, width| Region {
+        row,
+        col,
+        height,
+        width,
+    };
+    assert_eq!(
+        zoom_box(&cloud, &segs, 3.0, 0.0),
+        Some(region(40, 50, 41, 61))
+    );
     // A margin grows the box on every side (ceil(41 / 2) rows, ceil(61 / 2) columns), within
     // the image.
-    assert_eq!(zoom_box(&cloud, &segs, 3.0, 0.5), Some((19, 19, 83, 123)));
+    assert_eq!(
+        zoom_box(&cloud, &segs, 3.0, 0.5),
+        Some(region(19, 19, 83, 123))
+    );
     // Grown past the image on every side: clamped to the whole frame, so no crop.
     assert_eq!(zoom_box(&cloud, &segs, 3.0, 2.0), None);
     // Far from every point: no box.

@@ -31,6 +31,8 @@ use crate::ops::{
 
 /// The frozen batch norm's epsilon (DETR's `FrozenBatchNorm2d`).
 pub const FROZEN_BN_EPS: f32 = 1e-5;
+/// The trainable batch norm's epsilon in training (PyTorch's `BatchNorm2d` default).
+const BN_EPS: f64 = 1e-5;
 
 /// How the backbone's batch norms behave.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -174,7 +176,7 @@ struct BnCalibration {
 /// the convolution. Trainable ([`BackboneNorm::Batch`]): in training `y = (x - mean_B) /
 /// sqrt(var_B + eps) * w + b` with the batch's biased statistics, `w` and `b` variables.
 #[derive(Clone, Debug)]
-struct FrozenBatchNorm {
+struct BatchNorm {
     weight: Tensor,
     bias: Tensor,
     running_mean: Tensor,
@@ -187,7 +189,7 @@ struct FrozenBatchNorm {
     calibration: Arc<Mutex<Option<BnCalibration>>>,
 }
 
-impl FrozenBatchNorm {
+impl BatchNorm {
     fn new(channels: usize, vb: VarBuilder, trainable: bool) -> Result<Self> {
         let get = |name: &str, value: f64| -> Result<Tensor> {
             vb.get_with_hints(channels, name, Init::Const(value))
@@ -241,7 +243,15 @@ impl FrozenBatchNorm {
             _ => (self.weight.clone(), self.bias.clone()),
         };
         let dt = y.dtype();
-        batch_norm_nchw(y, &w.to_dtype(dt)?, &b.to_dtype(dt)?, 1e-5)
+        batch_norm_nchw(y, &w.to_dtype(dt)?, &b.to_dtype(dt)?, BN_EPS)
+    }
+
+    /// Whether a calibration pass is in progress.
+    fn is_calibrating(&self) -> bool {
+        self.calibration
+            .lock()
+            .map(|g| g.is_some())
+            .unwrap_or(false)
     }
 
     fn start_calibration(&self) -> Result<()> {
@@ -311,7 +321,7 @@ impl FrozenBatchNorm {
 struct ConvBn {
     /// `[Cout, Cin, k, k]`; a variable when trained, detached when frozen.
     weight: Tensor,
-    bn: FrozenBatchNorm,
+    bn: BatchNorm,
     stride: usize,
     padding: usize,
     /// Winograd-transformed weights (batch-norm scale folded in), set by
@@ -342,7 +352,7 @@ impl ConvBn {
         let weight = if trainable { weight } else { weight.detach() };
         Ok(Self {
             weight,
-            bn: FrozenBatchNorm::new(c_out, bn_vb, trainable && norm == BackboneNorm::Batch)?,
+            bn: BatchNorm::new(c_out, bn_vb, trainable && norm == BackboneNorm::Batch)?,
             stride,
             padding: kernel / 2,
             winograd: Arc::default(),
@@ -377,13 +387,8 @@ impl ConvBn {
         relu: bool,
         train: bool,
     ) -> Result<Tensor> {
-        let calibrating = self
-            .bn
-            .calibration
-            .lock()
-            .map(|g| g.is_some())
-            .unwrap_or(false);
-        if (train && self.bn.trainable.is_some()) || calibrating {
+        // Only trainable norms train or calibrate; frozen ones never take the lock.
+        if self.bn.trainable.is_some() && (train || self.bn.is_calibrating()) {
             return self.forward_batch_stats(x, residual, relu, train);
         }
         let (scale, shift) = self.bn.scale_shift()?;
