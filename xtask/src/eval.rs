@@ -6,8 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use bin_cloud::{Dataset, Split};
 use binpose::evaluate::{
-    draw_comparison, evaluate, markdown_scene_table, markdown_table, method_csv, method_report,
-    report, scans_csv, worst_and_median, write_cdf_plots, write_method_cdf_plots, SolverOutcome,
+    draw_comparison, evaluate_with, markdown_scene_table, markdown_table, method_csv,
+    method_report, reliability_lines, report, scans_csv, worst_and_median, write_cdf_plots,
+    write_method_cdf_plots, SizeInput, SolverOutcome,
 };
 use binpose::model::default_model_dir;
 use binpose::pipeline::{Estimator, SolverKind};
@@ -79,6 +80,26 @@ pub struct EvalArgs {
     /// around the first pass's segments, the zoom pass). Default: the model card's.
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
     pub passes: Option<u8>,
+    /// What the solvers are told of the bin's size (`--method letr`): `full` (height, length
+    /// and width of the dataset's bin model), `height` (the height only, as `binpose predict
+    /// --bin-height`: the top is estimated) or `nominal` (length and width off by
+    /// `--size-error-mm`, signs cycling per scan: a tape measure's sizes).
+    #[arg(long, value_enum, default_value_t = SizeChoice::Full)]
+    pub size: SizeChoice,
+    /// With `--size nominal`: how far off length and width are (mm).
+    #[arg(long, default_value_t = 10.0)]
+    pub size_error_mm: f64,
+}
+
+/// What the solvers are told of the bin's size.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SizeChoice {
+    /// Height, length and width.
+    Full,
+    /// The height only.
+    Height,
+    /// Length and width off by `--size-error-mm`.
+    Nominal,
 }
 
 fn split_of(name: &str) -> Split {
@@ -168,7 +189,22 @@ pub fn run(args: EvalArgs) -> Result<()> {
         n as u64,
         "eval {bar:40} {pos}/{len} scans ({per_sec}, eta {eta}) {msg}",
     );
-    let results = evaluate(&mut est, &dataset, split, &solvers, |r| {
+    let size_input = match args.size {
+        SizeChoice::Full => SizeInput::Full,
+        SizeChoice::Height => SizeInput::HeightOnly,
+        SizeChoice::Nominal => {
+            if !(args.size_error_mm.is_finite() && args.size_error_mm.abs() < 1000.0) {
+                anyhow::bail!(
+                    "--size-error-mm must be a number of mm under 1000, got {}",
+                    args.size_error_mm
+                );
+            }
+            SizeInput::Nominal {
+                error_mm: args.size_error_mm,
+            }
+        }
+    };
+    let results = evaluate_with(&mut est, &dataset, split, &solvers, size_input, |r| {
         bar.inc(1);
         if let Some((_, SolverOutcome::Failed(why))) = r
             .outcomes
@@ -194,6 +230,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         model_path.display()
     );
     println!("{}", markdown_table(&rep));
+    println!("{}", reliability_lines(&rep));
     println!("per scene (mean):\n\n{}", markdown_scene_table(&rep));
     if let Some(ms) = rep.median_detect_ms {
         println!("median network time per scan: {ms:.1} ms");
@@ -279,6 +316,7 @@ fn run_baseline(args: &EvalArgs, dataset: &Dataset, split: Split, json: &Path) -
         args.data.split, rep.n
     );
     println!("{}", markdown_table(&rep));
+    println!("{}", reliability_lines(&rep));
     println!("per scene (mean):\n\n{}", markdown_scene_table(&rep));
     for run in &runs {
         if let Some(ms) = run.median_ms() {

@@ -19,8 +19,10 @@ mod pose;
 mod segment;
 
 pub mod cases;
+pub mod rectfit;
 pub mod refine;
 pub mod robust;
+pub mod topsize;
 
 pub use error::GeomError;
 pub use paper::{

@@ -167,15 +167,15 @@ pub struct Refinement {
 
 /// Validated bin and the precomputed outline quantities.
 #[derive(Debug, Clone, Copy)]
-struct Geometry {
-    half_l: f64,
-    half_w: f64,
-    top_z: f64,
-    height: f64,
+pub(crate) struct Geometry {
+    pub(crate) half_l: f64,
+    pub(crate) half_w: f64,
+    pub(crate) top_z: f64,
+    pub(crate) height: f64,
 }
 
 impl Geometry {
-    fn new(bin: &BinBox) -> Result<Self, GeomError> {
+    pub(crate) fn new(bin: &BinBox) -> Result<Self, GeomError> {
         // Re-validate: the fields are public.
         let b = BinDimensions::new(bin.length_mm, bin.width_mm, bin.height_mm)?;
         Ok(Self {
@@ -187,7 +187,7 @@ impl Geometry {
     }
 
     /// The sides: (normal axis 0 = x / 1 = y, sign, half size along the normal, half length).
-    fn sides(&self) -> [(usize, f64, f64, f64); 4] {
+    pub(crate) fn sides(&self) -> [(usize, f64, f64, f64); 4] {
         [
             (0, 1.0, self.half_l, self.half_w),
             (0, -1.0, self.half_l, self.half_w),
@@ -203,25 +203,25 @@ impl Geometry {
 }
 
 /// Camera -> bin transform of a pose, precomputed.
-struct ToBin {
+pub(crate) struct ToBin {
     rt: Matrix3<f64>,
     t: Vector3<f64>,
 }
 
 impl ToBin {
-    fn new(pose: &Pose) -> Self {
+    pub(crate) fn new(pose: &Pose) -> Self {
         Self {
             rt: pose.rotation.matrix().transpose(),
             t: pose.translation_mm,
         }
     }
 
-    fn apply(&self, p: &[f32; 3]) -> Vector3<f64> {
+    pub(crate) fn apply(&self, p: &[f32; 3]) -> Vector3<f64> {
         self.rt * (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - self.t)
     }
 }
 
-fn is_valid(p: &[f32; 3]) -> bool {
+pub(crate) fn is_valid(p: &[f32; 3]) -> bool {
     p.iter().all(|v| v.is_finite()) && !(p[0] == 0.0 && p[1] == 0.0 && p[2] == 0.0)
 }
 
@@ -427,6 +427,79 @@ fn apply_plane(pose: &Pose, plane: &PlaneZ, geo: &Geometry) -> Pose {
     )
 }
 
+/// The along-side bins of one side of the posed outline, and which of them a point falls in.
+pub(crate) struct SideBins {
+    axis: usize,
+    sign: f64,
+    half_n: f64,
+    half_l: f64,
+    half_w: f64,
+    band_out: f64,
+    band_in: f64,
+    bin_mm: f64,
+    /// Half the side's length less the corner margins (mm).
+    pub(crate) usable: f64,
+    /// Number of bins.
+    pub(crate) count: usize,
+}
+
+impl SideBins {
+    /// The bins of `side` for points from `band_in` inside to `band_out` outside it; `None`
+    /// when the side is too short once the corners are left out.
+    pub(crate) fn new(
+        geo: &Geometry,
+        side: usize,
+        band_out: f64,
+        band_in: f64,
+        cfg: &RefineConfig,
+    ) -> Option<Self> {
+        let (axis, sign, half_n, half_a) = geo.sides()[side];
+        let usable = half_a - cfg.corner_margin_mm;
+        (usable > cfg.side_bin_mm).then(|| Self {
+            axis,
+            sign,
+            half_n,
+            half_l: geo.half_l,
+            half_w: geo.half_w,
+            band_out,
+            band_in,
+            bin_mm: cfg.side_bin_mm,
+            usable,
+            count: ((2.0 * usable) / cfg.side_bin_mm).ceil() as usize,
+        })
+    }
+
+    /// `(bin, outward distance)` of a bin-frame point in the band of this side and nearer to
+    /// it than to any other side; `None` otherwise.
+    pub(crate) fn locate(&self, p: &Vector3<f64>) -> Option<(usize, f64)> {
+        let (normal, along) = if self.axis == 0 {
+            (p.x, p.y)
+        } else {
+            (p.y, p.x)
+        };
+        let e = self.sign * normal - self.half_n;
+        if e > self.band_out || e < -self.band_in || along.abs() > self.usable {
+            return None;
+        }
+        // Nearest side only: the point must be farther from every other side's line.
+        let other = if self.axis == 0 {
+            p.y.abs() - self.half_w
+        } else {
+            p.x.abs() - self.half_l
+        };
+        if e.abs() > other.abs() && other > -self.band_in {
+            return None;
+        }
+        let k = (((along + self.usable) / self.bin_mm) as usize).min(self.count - 1);
+        Some((k, e))
+    }
+
+    /// The along-side coordinate of bin `k`'s centre (mm).
+    pub(crate) fn centre(&self, k: usize) -> f64 {
+        -self.usable + (k as f64 + 0.5) * self.bin_mm
+    }
+}
+
 /// Outer-edge samples of one side: (along coordinate, outward distance) per along-side bin.
 fn side_samples(
     points: &[Vector3<f64>],
@@ -436,40 +509,26 @@ fn side_samples(
     band_in: f64,
     cfg: &RefineConfig,
 ) -> Vec<(f64, f64)> {
-    let (axis, sign, half_n, half_a) = geo.sides()[side];
-    let usable = half_a - cfg.corner_margin_mm;
-    if usable <= cfg.side_bin_mm {
+    let Some(bins) = SideBins::new(geo, side, band_out, band_in, cfg) else {
         return Vec::new();
-    }
-    let nbins = ((2.0 * usable) / cfg.side_bin_mm).ceil() as usize;
-    let mut best = vec![f64::NEG_INFINITY; nbins];
+    };
+    let mut best = vec![f64::NEG_INFINITY; bins.count];
     for p in points {
-        let (normal, along) = if axis == 0 { (p.x, p.y) } else { (p.y, p.x) };
-        let e = sign * normal - half_n;
-        if e > band_out || e < -band_in || along.abs() > usable {
-            continue;
-        }
-        // Nearest side only: the point must be farther from every other side's line.
-        let ex = p.x.abs() - geo.half_l;
-        let ey = p.y.abs() - geo.half_w;
-        let other = if axis == 0 { ey } else { ex };
-        if e.abs() > other.abs() && other > -band_in {
-            continue;
-        }
-        let k = (((along + usable) / cfg.side_bin_mm) as usize).min(nbins - 1);
-        if e > best[k] {
-            best[k] = e;
+        if let Some((k, e)) = bins.locate(p) {
+            if e > best[k] {
+                best[k] = e;
+            }
         }
     }
     best.iter()
         .enumerate()
         .filter(|(_, e)| e.is_finite())
-        .map(|(k, &e)| (-usable + (k as f64 + 0.5) * cfg.side_bin_mm, e))
+        .map(|(k, &e)| (bins.centre(k), e))
         .collect()
 }
 
 /// Robust line `e = alpha + beta * along` through the samples; `None` with too few of them.
-fn fit_side_line(samples: &[(f64, f64)], c: f64) -> Option<(f64, f64, f64)> {
+pub(crate) fn fit_side_line(samples: &[(f64, f64)], c: f64) -> Option<(f64, f64, f64)> {
     if samples.len() < 4 {
         return None;
     }
@@ -917,8 +976,15 @@ pub fn refine_pose(
     let mut best: Option<(usize, Pose, FitQuality)> = None;
     let mut results: Vec<(usize, Pose, FitQuality)> = Vec::new();
     let mut last_err = None;
-    let far_off =
-        |pose: &Pose| (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm;
+    // A refinement, not a search: a result far from the start, or whose top plane turned more
+    // than `max_tilt_deg` from the start's (hypotheses chained through tilted offsets can end
+    // on a wall), is another object.
+    let z0 = initial.axes().2;
+    let cos_tilt = cfg.max_tilt_deg.to_radians().cos();
+    let far_off = |pose: &Pose| {
+        (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm
+            || pose.axes().2.dot(&z0) < cos_tilt
+    };
     // Fine steps and the fine score of a coarse result; kept unless it went too far (a
     // refinement, not a search: a result far from the start is another object).
     let max_coverage = std::cell::Cell::new(0.0f64);

@@ -26,6 +26,7 @@ use nalgebra::{Matrix3, Point3, Rotation3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::paper::validate_inputs;
+use crate::rectfit::{fit_rectangle, robust_cost, RectFit, RectFitConfig, Weighted};
 use crate::{GeomError, Pose, Segment3, MIN_SEGMENT_LENGTH_MM};
 
 /// Outer dimensions of a bin (mm): the top rectangle is length x width, the origin is the
@@ -569,12 +570,16 @@ const SUPPORT_TIE_REL: f64 = 1e-6;
 ///   [`RobustConfig::max_candidates`] highest, at least [`RobustConfig::min_score`]).
 /// * `bin_height_mm`: the bin's height; the origin is `bin_height_mm / 2` below the top.
 /// * `top_size_mm`: `[length, width]` of the top's outer rectangle (any order). When `None`
-///   the size is estimated from the in-plane segments (see `estimate_half_sizes`: per axis the
-///   larger of the two side lines' separation and the longest segment along it), which
-///   underestimates the size when a side is missing or short; give the size whenever known.
+///   length and width are fitted too, from the segments' guess (see
+///   [`crate::topsize::top_guess_from_segments`]); an axis no pair of opposite sides
+///   constrains keeps the guess. Give the size whenever known.
 ///
-/// Errors as [`crate::pose_from_segments`] for bad input, [`GeomError::NoPlane`] when no two
-/// segments span a plane and [`GeomError::NoRectangle`] when no axis-aligned segments remain.
+/// The hypotheses (the consensus fit of [`consensus_pose_from_segments`] when it has one, the
+/// paper's closed form on the four best candidates and on each three of them, each also turned
+/// 90 degrees) are each fitted by [`crate::rectfit::fit_rectangle`]; the lowest robust cost
+/// wins. Never fails with two or more non-degenerate segments: the errors are those of
+/// [`crate::pose_from_segments`] for bad input (fewer than 2 usable segments, non-finite
+/// values, a bad height or size).
 pub fn robust_pose_from_segments(
     segments: &[Segment3],
     scores: &[f64],
@@ -582,12 +587,180 @@ pub fn robust_pose_from_segments(
     top_size_mm: Option<[f64; 2]>,
     config: &RobustConfig,
 ) -> Result<RobustFit, GeomError> {
+    check_inputs(segments, scores, bin_height_mm, top_size_mm)?;
+    let top = top_size_mm.map(|[l, w]| [l.max(w), l.min(w)]);
+    let mut all = candidates(segments, scores, config)?;
+    // A canonical order (score, then coordinates; endpoints ordered) makes the fit independent
+    // of the input's order and of each segment's direction, to the last bit.
+    for c in &mut all {
+        if c.seg.p2.coords.as_slice() < c.seg.p1.coords.as_slice() {
+            c.seg = c.seg.reversed();
+        }
+    }
+    all.sort_by(|a, b| {
+        b.weight.total_cmp(&a.weight).then_with(|| {
+            let (ka, kb) = (a.seg.to_array(), b.seg.to_array());
+            ka.iter()
+                .zip(&kb)
+                .map(|(x, y)| x.total_cmp(y))
+                .find(|o| o.is_ne())
+                .unwrap_or(std::cmp::Ordering::Equal)
+        })
+    });
+    let cands: Vec<Weighted> = all
+        .iter()
+        .map(|c| Weighted {
+            seg: c.seg,
+            weight: c.weight,
+        })
+        .collect();
+    let segs: Vec<Segment3> = all.iter().map(|c| c.seg).collect();
+    let weights: Vec<f64> = all.iter().map(|c| c.weight).collect();
+
+    // Starting hypotheses: (pose, top guess).
+    let mut starts: Vec<(Pose, Option<[f64; 2]>)> = Vec::new();
+    let consensus = consensus_pose_from_segments(segments, scores, bin_height_mm, top, config);
+    // The consensus fit stands when its gates passed with at least
+    // [`CONSENSUS_MIN_INLIERS`] segments on the rectangle: then it is precise, and refitting it
+    // lost accuracy among distractors (`tests/robust.rs`). On fewer (noisy segments, where the
+    // gates leave two) it is often a wrong rectangle, and the hypotheses below decide.
+    if let Ok(fit) = &consensus {
+        if fit.inliers.len() >= CONSENSUS_MIN_INLIERS {
+            return Ok(fit.clone());
+        }
+    }
+    let best4: Vec<usize> = (0..segs.len().min(crate::PAPER_SEGMENTS)).collect();
+    let mut subsets: Vec<Vec<usize>> = vec![best4.clone()];
+    if best4.len() >= 3 {
+        for leave in 0..best4.len() {
+            subsets.push(best4.iter().copied().filter(|&i| i != leave).collect());
+        }
+    }
+    for subset in &subsets {
+        let ss: Vec<Segment3> = subset.iter().map(|&i| segs[i]).collect();
+        let sw: Vec<f64> = subset.iter().map(|&i| weights[i].max(1e-6)).collect();
+        if let Ok(p) = crate::pose_from_segments(&ss, &sw, bin_height_mm) {
+            starts.push((p, crate::topsize::top_guess_from_segments(&p, &ss, &sw)));
+        }
+    }
+    let quarter = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+    let rect_cfg = RectFitConfig {
+        angle_tolerance_deg: config
+            .angle_tolerance_deg
+            .max(RectFitConfig::default().angle_tolerance_deg),
+        ..RectFitConfig::default()
+    };
+    if starts.is_empty() {
+        return Err(GeomError::NoPlane {
+            reason: "the segments span no plane (collinear or coincident)".to_string(),
+        });
+    }
+    let fallback_guess = extent_guess(&segs);
+    let mut fits: Vec<RectFit> = Vec::new();
+    for (pose, guess) in &starts {
+        let g = guess.unwrap_or(fallback_guess);
+        let turned = (
+            Pose::new(pose.rotation * quarter, pose.translation_mm),
+            [g[1], g[0]],
+        );
+        for (p, g) in [(*pose, g), turned] {
+            let start_top = top.map(|t| if g[0] >= g[1] { t } else { [t[1], t[0]] });
+            if let Some(f) = fit_rectangle(&cands, &p, start_top, g, bin_height_mm, &rect_cfg) {
+                fits.push(f);
+            }
+        }
+    }
+    // Hypotheses compared at one scale: the median of their own.
+    let mut scales: Vec<f64> = fits.iter().map(|f| f.scale_mm).collect();
+    scales.sort_by(f64::total_cmp);
+    let common = scales
+        .get(scales.len() / 2)
+        .copied()
+        .unwrap_or(rect_cfg.min_scale_mm);
+    let best = fits
+        .iter()
+        .map(|f| {
+            let c = robust_cost(&cands, &f.pose, f.top_mm, bin_height_mm, common, &rect_cfg);
+            (c, f)
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, f)| *f);
+    let Some(fit) = best else {
+        return Err(GeomError::NoRectangle {
+            reason: "no segment runs along a side of any hypothesis".to_string(),
+        });
+    };
+    Ok(finish_fit(&fit, &all, bin_height_mm))
+}
+
+/// Fewest segments on the consensus rectangle for it to stand without competition.
+pub const CONSENSUS_MIN_INLIERS: usize = 3;
+
+/// The shared input checks of the solvers.
+fn check_inputs(
+    segments: &[Segment3],
+    scores: &[f64],
+    bin_height_mm: f64,
+    top_size_mm: Option<[f64; 2]>,
+) -> Result<(), GeomError> {
     validate_inputs(segments, scores, bin_height_mm, 2)?;
     if let Some([l, w]) = top_size_mm {
         check_positive(l, "length")?;
         check_positive(w, "width")?;
     }
-    // Candidates: the highest-scoring non-degenerate segments.
+    Ok(())
+}
+
+/// A size guess from the candidates alone: the two longest segments' lengths.
+fn extent_guess(segs: &[Segment3]) -> [f64; 2] {
+    let mut l: Vec<f64> = segs.iter().map(Segment3::length_mm).collect();
+    l.sort_by(|a, b| b.total_cmp(a));
+    let a = l.first().copied().unwrap_or(1.0).max(1.0);
+    let b = l.get(1).copied().unwrap_or(a).max(1.0);
+    [a.max(b), a.min(b)]
+}
+
+/// The fitted rectangle as the solver's result: x along the length, z toward the camera, of
+/// the two symmetric twins the one whose x axis has a non-negative camera-x component.
+fn finish_fit(fit: &RectFit, all: &[Cand], bin_height_mm: f64) -> RobustFit {
+    let (mut x, mut y, mut z) = fit.pose.axes();
+    let mut top = fit.top_mm;
+    let centre = fit.pose.translation_mm + z * (bin_height_mm / 2.0);
+    if top[1] > top[0] {
+        // Width longer than length: the length runs along y.
+        std::mem::swap(&mut x, &mut y);
+        top.swap(0, 1);
+    }
+    if z.z > 0.0 {
+        z = -z;
+    }
+    if x.x < 0.0 || (x.x == 0.0 && x.y < 0.0) {
+        x = -x;
+    }
+    // Re-orthonormalise (x in the plane of z).
+    let x = (x - z * z.dot(&x)).normalize();
+    let y = z.cross(&x);
+    let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
+    let inliers: Vec<usize> = all
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i < 64 && fit.inlier_mask & (1 << i) != 0)
+        .map(|(_, c)| c.index)
+        .collect();
+    RobustFit {
+        pose: Pose::new(rotation, centre - z * (bin_height_mm / 2.0)),
+        residual_mm: fit.residual_mm,
+        inliers,
+        top_size_mm: [top[0].abs(), top[1].abs()],
+    }
+}
+
+/// The highest-scoring non-degenerate segments as candidates (at least two).
+fn candidates(
+    segments: &[Segment3],
+    scores: &[f64],
+    config: &RobustConfig,
+) -> Result<Vec<Cand>, GeomError> {
     let order = crate::top_k_by_score(scores, segments.len());
     let mut all: Vec<Cand> = order
         .iter()
@@ -616,6 +789,22 @@ pub fn robust_pose_from_segments(
             c.weight = 1.0;
         }
     }
+    Ok(all)
+}
+
+/// The consensus solver (the robust solver's first hypothesis): a plane by consensus of
+/// segment pairs, the dominant in-plane direction, and a rectangle of the bin's size voted by
+/// the axis-aligned segments (steps 1-4 of the module docs). Strict: it fails when its gates
+/// (plane and side tolerances) leave too little.
+pub fn consensus_pose_from_segments(
+    segments: &[Segment3],
+    scores: &[f64],
+    bin_height_mm: f64,
+    top_size_mm: Option<[f64; 2]>,
+    config: &RobustConfig,
+) -> Result<RobustFit, GeomError> {
+    check_inputs(segments, scores, bin_height_mm, top_size_mm)?;
+    let all = candidates(segments, scores, config)?;
 
     let planes = consensus_planes(&all, config)?;
     let mut fits: Vec<(f64, Plane, RobustFit)> = Vec::new();

@@ -3,6 +3,7 @@
 //! analytically, seen by a camera looking down.
 
 use binpose_geom::refine::{refine_pose, score_pose, BinBox, RefineConfig};
+use binpose_geom::topsize::{refine_pose_free_size, top_guess_from_segments};
 use binpose_geom::{BinDimensions, GeomError, Pose};
 use nalgebra::{Point3, Rotation3, Vector3};
 use proptest::prelude::*;
@@ -214,23 +215,137 @@ fn score_ranks_truth_above_shifted_poses() {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(12))]
 
-    /// Never worse than the start by its own score: either improved with a higher score, or the
-    /// start comes back unchanged.
+    /// From any start within the network's error range (up to 60 mm and 12 degrees off), the
+    /// refinement succeeds and lands on the bin: an error, a wrong local optimum or a start
+    /// returned unimproved all fail.
     #[test]
-    fn never_worse_than_start(seed in 0u64..1000, t in 0.0f64..150.0, r in 0.0f64..30.0) {
+    fn converges_from_any_start_in_range(seed in 0u64..1000, t in 0.0f64..60.0, r in 0.0f64..12.0) {
         let gt = truth();
         let pts = scene(&bin(), &gt, 6.0, true, seed);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let start = perturb(&gt, t, r, &mut rng);
-        if let Ok(out) = refine_pose(&pts, &start, &bin(), &RefineConfig::default()) {
-            if out.improved {
-                prop_assert!(out.fit.score > out.start_fit.score);
-            } else {
-                prop_assert_eq!(out.pose, start);
-                prop_assert_eq!(out.fit, out.start_fit);
-            }
+        let out = refine_pose(&pts, &start, &bin(), &RefineConfig::default());
+        prop_assert!(out.is_ok(), "{:?}", out.err());
+        let out = out.unwrap();
+        let (et, er) = errors(&gt, &out.pose);
+        prop_assert!(et < 4.0 && er < 1.0, "{} mm, {} deg from {} mm / {} deg", et, er, t, r);
+        prop_assert!(out.fit.score >= out.start_fit.score);
+    }
+}
+
+/// Height only: from a top guessed 40 mm short and 30 mm long, the free-size refinement finds
+/// the true top (both axes measured) and the pose.
+#[test]
+fn free_size_recovers_the_top_from_a_wrong_guess() {
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 3.0, true, 11);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let cfg = RefineConfig::default();
+    for (trial, guess) in [[560.0, 430.0], [640.0, 370.0], [600.0, 400.0]]
+        .into_iter()
+        .enumerate()
+    {
+        let start = perturb(&gt, 20.0, 4.0, &mut rng);
+        let bin_guess = BinDimensions::new(guess[0], guess[1], 250.0).unwrap();
+        let out = refine_pose_free_size(&pts, 0, &start, &bin_guess, &cfg).unwrap();
+        let (et, er) = errors(&gt, &out.refinement.pose);
+        assert_eq!(out.top.measured, [true, true], "trial {trial}");
+        assert!(
+            (out.top.length_mm - 600.0).abs() < 3.0 && (out.top.width_mm - 400.0).abs() < 3.0,
+            "trial {trial}: {:?}",
+            out.top
+        );
+        assert!(et < 3.0 && er < 0.5, "trial {trial}: {et} mm, {er} deg");
+    }
+}
+
+/// Renders camera-frame points into a row-major structured cloud (pinhole, focal `f` px,
+/// centre of the `w x h` image, nearest point per pixel), keeping columns `cols` and rows
+/// `rows` only: the frame of a camera that sees part of the scene. Returns the cloud and its
+/// width.
+fn structured(
+    pts: &[[f32; 3]],
+    f: f64,
+    (w, h): (usize, usize),
+    cols: std::ops::Range<usize>,
+    rows: std::ops::Range<usize>,
+) -> (Vec<[f32; 3]>, usize) {
+    let cw = cols.end - cols.start;
+    let mut img = vec![[0f32; 3]; cw * (rows.end - rows.start)];
+    for p in pts {
+        let z = f64::from(p[2]);
+        if z <= 0.0 {
+            continue;
+        }
+        let u = (f * f64::from(p[0]) / z + w as f64 / 2.0).floor();
+        let v = (f * f64::from(p[1]) / z + h as f64 / 2.0).floor();
+        if u < 0.0 || v < 0.0 {
+            continue;
+        }
+        let (u, v) = (u as usize, v as usize);
+        if !cols.contains(&u) || !rows.contains(&v) {
+            continue;
+        }
+        let k = (v - rows.start) * cw + (u - cols.start);
+        if img[k][2] == 0.0 || img[k][2] > p[2] {
+            img[k] = *p;
         }
     }
+    (img, cw)
+}
+
+/// The frame cuts the bin's +x side: with the image layout that axis is not measured and
+/// keeps the guess; the other axis is measured, and the pose is still right.
+#[test]
+fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 1.5, false, 12);
+    let (w, h, f) = (800usize, 600usize, 700.0);
+    let project = |x: f64| {
+        let c = gt.transform_bin_to_camera(&Point3::new(x, 0.0, 125.0));
+        (
+            f * c.x / c.z + w as f64 / 2.0,
+            f * c.y / c.z + h as f64 / 2.0,
+        )
+    };
+    // Cut where the bin's x = +180 mm projects, on the image axis +x runs along most.
+    let ((u0, v0), (u1, v1)) = (project(180.0), project(300.0));
+    let (cols, rows) = if (u1 - u0).abs() > (v1 - v0).abs() {
+        if u1 > u0 {
+            (0..u0 as usize, 0..h)
+        } else {
+            (u0 as usize..w, 0..h)
+        }
+    } else if v1 > v0 {
+        (0..w, 0..v0 as usize)
+    } else {
+        (0..w, v0 as usize..h)
+    };
+    let (cloud, width) = structured(&pts, f, (w, h), cols, rows);
+    let bin_guess = BinDimensions::new(620.0, 380.0, 250.0).unwrap();
+    let cfg = RefineConfig::default();
+    let out = refine_pose_free_size(&cloud, width, &gt, &bin_guess, &cfg).unwrap();
+    assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
+    assert!((out.top.length_mm - 620.0).abs() < 1e-9, "{:?}", out.top);
+    assert!((out.top.width_mm - 400.0).abs() < 4.0, "{:?}", out.top);
+    let (_, er) = errors(&gt, &out.refinement.pose);
+    assert!(er < 1.0, "{er} deg");
+}
+
+/// The guess from the segments of a perfect detection is the true top.
+#[test]
+fn top_guess_from_exact_segments() {
+    let gt = truth();
+    let edges = bin().top_edges_camera_mm(&gt);
+    let g = top_guess_from_segments(&gt, &edges, &[0.9, 0.8, 0.7, 0.6]).unwrap();
+    assert!(
+        (g[0] - 600.0).abs() < 1e-6 && (g[1] - 400.0).abs() < 1e-6,
+        "{g:?}"
+    );
+    // Degenerate: every segment at the centre.
+    let c = Point3::from(gt.translation_mm);
+    let tiny = [binpose_geom::Segment3::new(c, c); 4];
+    assert!(top_guess_from_segments(&gt, &tiny, &[0.9; 4]).is_none());
 }
 
 /// A rectangle of the bin's size lying on a flat floor has rim-level points all around it

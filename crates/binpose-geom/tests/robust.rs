@@ -5,7 +5,9 @@ mod common;
 use binpose_geom::robust::{robust_pose_from_segments, robust_pose_with_dimensions};
 use binpose_geom::{pose_from_segments, GeomError, RobustConfig, Segment3};
 use common::*;
+use nalgebra::Point3;
 use proptest::prelude::*;
+use rand::Rng;
 use rand::SeedableRng;
 
 fn trial_strategy(scenario: Scenario) -> impl Strategy<Value = Trial> {
@@ -165,20 +167,106 @@ fn degenerate_input_is_a_typed_error() {
 }
 
 /// Sides along one axis only (here the two long sides of a 600 x 400 top) leave the rectangle
-/// free to slide along them: an error, not an arbitrary position (it used to depend on the
-/// last bits of the input).
+/// free to slide along them: a pose still comes back (the start's position along them), with
+/// the plane, the direction and the position across them right.
 #[test]
-fn parallel_sides_only_do_not_fix_the_position() {
+fn parallel_sides_only_give_the_constrained_part() {
     let cfg = RobustConfig::default();
     let a = Segment3::from_array([-300.0, -200.0, 1000.0, 300.0, -200.0, 1000.0]);
     let b = Segment3::from_array([-250.0, 200.0, 1000.0, 250.0, 200.0, 1000.0]);
-    let out = robust_pose_from_segments(&[a, b], &[1.0, 1.0], 200.0, Some([600.0, 400.0]), &cfg);
-    assert!(matches!(out, Err(GeomError::NoRectangle { .. })), "{out:?}");
+    let fit =
+        robust_pose_from_segments(&[a, b], &[1.0, 1.0], 200.0, Some([600.0, 400.0]), &cfg).unwrap();
+    let (x, _, z) = fit.pose.axes();
+    assert!(x.x.abs() > 0.999 && z.z < -0.999, "{:?}", fit.pose);
+    let t = fit.pose.translation_mm;
+    assert!(t.y.abs() < 1.0 && (t.z - 1100.0).abs() < 1.0, "{t:?}");
     // With a short side too the position is fixed.
     let c = Segment3::from_array([300.0, -200.0, 1000.0, 300.0, 200.0, 1000.0]);
     let fit = robust_pose_from_segments(&[a, b, c], &[1.0; 3], 200.0, Some([600.0, 400.0]), &cfg)
         .unwrap();
     assert!((fit.pose.translation_mm.x).abs() < 1.0, "{:?}", fit.pose);
+}
+
+/// The network's kind of error: every endpoint up to 30 mm off (uniform, per coordinate).
+fn jitter(t: &Trial, mm: f64, rng: &mut impl rand::Rng) -> Vec<Segment3> {
+    t.segments
+        .iter()
+        .take(4)
+        .map(|s| {
+            let mut v = s.to_array();
+            for x in &mut v {
+                *x += rng.random_range(-mm..mm);
+            }
+            Segment3::from_array(v)
+        })
+        .collect()
+}
+
+/// Four edges each 30 mm off (the consensus gates reject most such sets): never a failure,
+/// the mean rotation error no worse than the paper's procedure and the mean translation error
+/// within 5% of it (measured: 10.96 mm against 10.58, 3.25 deg against 3.61).
+#[test]
+fn noisy_edges_never_fail_and_match_the_paper() {
+    let cfg = RobustConfig::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let (mut paper, mut robust) = (Vec::new(), Vec::new());
+    for _ in 0..150 {
+        let t = make_trial(&mut rng, Scenario::Clean, 0.0);
+        let segs = jitter(&t, 30.0, &mut rng);
+        let scores = [0.9, 0.85, 0.8, 0.75];
+        paper.push(
+            pose_from_segments(&segs, &scores, t.dims.height_mm)
+                .ok()
+                .map(|p| pose_error(&p, &t.pose)),
+        );
+        let fit = robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg).unwrap();
+        robust.push(Some(pose_error(&fit.pose, &t.pose)));
+    }
+    let (p, r) = (tally(&paper), tally(&robust));
+    assert_eq!(r.failures, 0);
+    assert!(
+        r.mean_te_mm <= 1.05 * p.mean_te_mm && r.mean_re_deg <= p.mean_re_deg,
+        "robust {r:?} vs paper {p:?}"
+    );
+}
+
+/// One of four edges replaced by a random segment: the robust error at most a third of the
+/// paper's (means over 150 trials).
+#[test]
+fn one_outlier_of_four_costs_a_third_of_the_paper_error() {
+    let cfg = RobustConfig::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(22);
+    let (mut paper, mut robust) = (Vec::new(), Vec::new());
+    for k in 0..150 {
+        let t = make_trial(&mut rng, Scenario::Clean, 0.0);
+        let mut segs = jitter(&t, 5.0, &mut rng);
+        let c = t.pose.translation_mm;
+        let mut end = || {
+            Point3::new(
+                c.x + rng.random_range(-500.0..500.0),
+                c.y + rng.random_range(-500.0..500.0),
+                c.z + rng.random_range(-300.0..300.0),
+            )
+        };
+        segs[k % 4] = Segment3::new(end(), end());
+        let scores = [0.9, 0.85, 0.8, 0.75];
+        paper.push(
+            pose_from_segments(&segs, &scores, t.dims.height_mm)
+                .ok()
+                .map(|p| pose_error(&p, &t.pose)),
+        );
+        robust.push(
+            robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg)
+                .ok()
+                .map(|f| pose_error(&f.pose, &t.pose)),
+        );
+    }
+    let (p, r) = (tally(&paper), tally(&robust));
+    assert_eq!(r.failures, 0);
+    assert!(
+        r.mean_te_mm * 3.0 <= p.mean_te_mm && r.mean_re_deg * 3.0 <= p.mean_re_deg,
+        "robust {r:?} vs paper {p:?}"
+    );
 }
 
 proptest! {

@@ -25,9 +25,54 @@ pub enum SolverOutcome {
         errors: PoseErrors,
         /// The solver's residual (mm).
         residual_mm: f64,
+        /// The pose's fit to the scan and its reliability flag.
+        quality: Quality,
     },
     /// No pose; why.
     Failed(String),
+}
+
+/// How a pose fits its scan, as `predict` reports it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Quality {
+    /// Whether the pose passed the reliability thresholds (`pipeline::is_reliable`).
+    pub reliable: bool,
+    /// The rim's fit score, when scored.
+    pub fit_score: Option<f64>,
+    /// The outline's coverage by rim points, when scored.
+    pub coverage: Option<f64>,
+    /// The top size the pose used (mm), when known.
+    pub top_mm: Option<[f64; 2]>,
+}
+
+/// What the solvers are told of the bin's size in an evaluation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SizeInput {
+    /// Height, length and width from the dataset's bin model (as `--bin-model-id`).
+    Full,
+    /// The height only (`predict --bin-height`): the top is estimated.
+    HeightOnly,
+    /// A tape measure's sizes: length and width each off by `error_mm`, the signs cycling
+    /// through the four combinations with the scan's index in its split.
+    Nominal {
+        /// How far off length and width are (mm).
+        error_mm: f64,
+    },
+}
+
+impl SizeInput {
+    /// The top given to the solvers for the scan at `index`, from the true `top`.
+    pub fn top(&self, top: Option<[f64; 2]>, index: usize) -> Option<[f64; 2]> {
+        match self {
+            SizeInput::Full => top,
+            SizeInput::HeightOnly => None,
+            SizeInput::Nominal { error_mm } => top.map(|[l, w]| {
+                let sl = if index % 2 == 0 { 1.0 } else { -1.0 };
+                let sw = if (index / 2) % 2 == 0 { 1.0 } else { -1.0 };
+                [l + sl * error_mm, w + sw * error_mm]
+            }),
+        }
+    }
 }
 
 /// One evaluated scan.
@@ -64,6 +109,18 @@ pub fn evaluate(
     dataset: &Dataset,
     split: Split,
     solvers: &[SolverKind],
+    progress: impl FnMut(&ScanResult),
+) -> Vec<ScanResult> {
+    evaluate_with(est, dataset, split, solvers, SizeInput::Full, progress)
+}
+
+/// [`evaluate`] with what the solvers are told of the bin's size.
+pub fn evaluate_with(
+    est: &mut Estimator,
+    dataset: &Dataset,
+    split: Split,
+    solvers: &[SolverKind],
+    size_input: SizeInput,
     mut progress: impl FnMut(&ScanResult),
 ) -> Vec<ScanResult> {
     let mut results = Vec::with_capacity(dataset.len(split));
@@ -106,11 +163,14 @@ pub fn evaluate(
         result.detect_ms = start.elapsed().as_secs_f64() * 1e3;
         let size = BinSize {
             height_mm: sample.bin_height_mm,
-            top_mm: {
-                let d = &info.bin_dimensions;
-                let (l, w) = (d.length_mm(), d.width_mm());
-                (l > 0.0 && w > 0.0).then_some([l.max(w), l.min(w)])
-            },
+            top_mm: size_input.top(
+                {
+                    let d = &info.bin_dimensions;
+                    let (l, w) = (d.length_mm(), d.width_mm());
+                    (l > 0.0 && w > 0.0).then_some([l.max(w), l.min(w)])
+                },
+                index,
+            ),
         };
         let (r_gt, t_gt) = ground_truth(&sample.transform_bin_to_camera);
         for &solver in solvers {
@@ -124,6 +184,12 @@ pub fn evaluate(
                         Ok(errors) => SolverOutcome::Solved {
                             errors,
                             residual_mm: e.residual_mm,
+                            quality: Quality {
+                                reliable: e.reliable,
+                                fit_score: e.fit.map(|f| f.score),
+                                coverage: e.fit.map(|f| f.coverage),
+                                top_mm: e.top_mm,
+                            },
                         },
                         Err(err) => SolverOutcome::Failed(format!("errors: {err}")),
                     }
@@ -156,6 +222,14 @@ pub struct SolverSummary {
     pub std_ere_deg: Option<f64>,
     /// Scans without a pose (not in the statistics above).
     pub failures: usize,
+    /// Solved scans whose pose is flagged unreliable (counted in the statistics above).
+    pub flagged: usize,
+    /// Of the poses flagged reliable, the fraction within 1 cm and 1 deg (`None`: none
+    /// reliable).
+    pub reliable_within_1cm_1deg: Option<f64>,
+    /// Of the poses off by more than 5 cm or 5 deg, the fraction flagged unreliable (`None`:
+    /// no such pose).
+    pub gross_errors_flagged: Option<f64>,
     /// Largest e_TE (cm).
     pub max_ete_cm: Option<f64>,
     /// Largest e_RE (deg).
@@ -191,7 +265,68 @@ pub fn records(
         .collect()
 }
 
-/// Summarises records in the report's shape.
+/// Per-solver (errors, quality) of the solved scans of `results` (optionally of `scene`).
+pub fn solved_quality(
+    results: &[ScanResult],
+    solver: SolverKind,
+    scene: Option<&str>,
+) -> Vec<(PoseErrors, Quality)> {
+    results
+        .iter()
+        .filter(|r| scene.is_none_or(|s| s == r.scene))
+        .filter_map(|r| match r.outcomes.iter().find(|(s, _)| *s == solver) {
+            Some((
+                _,
+                SolverOutcome::Solved {
+                    errors, quality, ..
+                },
+            )) => Some((*errors, *quality)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The reliability rates of solved poses: (flagged count, fraction of reliable ones within
+/// 1 cm and 1 deg, fraction of those off by over 5 cm or 5 deg that are flagged).
+pub fn reliability_rates(solved: &[(PoseErrors, Quality)]) -> (usize, Option<f64>, Option<f64>) {
+    let flagged = solved.iter().filter(|(_, q)| !q.reliable).count();
+    let reliable: Vec<&PoseErrors> = solved
+        .iter()
+        .filter(|(_, q)| q.reliable)
+        .map(|(e, _)| e)
+        .collect();
+    let good = reliable
+        .iter()
+        .filter(|e| e.e_te_cm <= 1.0 && e.e_re_deg <= 1.0)
+        .count();
+    let gross: Vec<&Quality> = solved
+        .iter()
+        .filter(|(e, _)| e.e_te_cm > 5.0 || e.e_re_deg > 5.0)
+        .map(|(_, q)| q)
+        .collect();
+    let caught = gross.iter().filter(|q| !q.reliable).count();
+    (
+        flagged,
+        (!reliable.is_empty()).then(|| good as f64 / reliable.len() as f64),
+        (!gross.is_empty()).then(|| caught as f64 / gross.len() as f64),
+    )
+}
+
+/// Summarises records in the report's shape, with the reliability rates of `solved`.
+pub fn solver_summary_with(
+    recs: &[pose_metrics::ScanRecord],
+    solved: &[(PoseErrors, Quality)],
+) -> SolverSummary {
+    let mut s = solver_summary(recs);
+    let (flagged, precision, recall) = reliability_rates(solved);
+    s.flagged = flagged;
+    s.reliable_within_1cm_1deg = precision;
+    s.gross_errors_flagged = recall;
+    s
+}
+
+/// Summarises records in the report's shape (no reliability flags: every solved pose counts
+/// as flagged, see [`solver_summary_with`]).
 pub fn solver_summary(recs: &[pose_metrics::ScanRecord]) -> SolverSummary {
     let summary = pose_metrics::summarize(recs);
     let te = summary.e_te_cm;
@@ -204,6 +339,9 @@ pub fn solver_summary(recs: &[pose_metrics::ScanRecord]) -> SolverSummary {
         median_ere_deg: re.map(|s| s.median),
         std_ere_deg: re.map(|s| s.std),
         failures: summary.failed,
+        flagged: summary.solved,
+        reliable_within_1cm_1deg: None,
+        gross_errors_flagged: None,
         max_ete_cm: te.map(|s| s.max),
         max_ere_deg: re.map(|s| s.max),
         within: summary.within.clone(),
@@ -251,7 +389,10 @@ pub fn report(
     for &s in solvers {
         solver_map.insert(
             s.name().to_string(),
-            solver_summary(&records(results, s, None)),
+            solver_summary_with(
+                &records(results, s, None),
+                &solved_quality(results, s, None),
+            ),
         );
     }
     let mut scenes = BTreeMap::new();
@@ -263,7 +404,10 @@ pub fn report(
         for &s in solvers {
             per.insert(
                 s.name().to_string(),
-                solver_summary(&records(results, s, Some(scene))),
+                solver_summary_with(
+                    &records(results, s, Some(scene)),
+                    &solved_quality(results, s, Some(scene)),
+                ),
             );
         }
         scenes.insert(scene.to_string(), per);
@@ -289,7 +433,7 @@ pub fn report(
 /// fractions, failures), as Markdown.
 pub fn markdown_table(report: &EvalReport) -> String {
     let mut out = String::from(
-        "| solver | e_TE mean cm | median | std | max | e_RE mean deg | median | std | max | <1cm,1deg | <2cm,2deg | <5cm,5deg | failures |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| solver | e_TE mean cm | median | std | max | e_RE mean deg | median | std | max | <1cm,1deg | <2cm,2deg | <5cm,5deg | failures | flagged |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
     for (name, s) in &report.solvers {
@@ -299,7 +443,7 @@ pub fn markdown_table(report: &EvalReport) -> String {
             .map(|t| format!("{:.1}%", 100.0 * t.fraction))
             .collect();
         out.push_str(&format!(
-            "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             f(s.mean_ete_cm),
             f(s.median_ete_cm),
             f(s.std_ete_cm),
@@ -309,7 +453,25 @@ pub fn markdown_table(report: &EvalReport) -> String {
             f(s.std_ere_deg),
             f(s.max_ere_deg),
             w.join(" | "),
-            s.failures
+            s.failures,
+            s.flagged
+        ));
+    }
+    out
+}
+
+/// One line per solver: how many poses are flagged, the fraction of reliable ones within
+/// 1 cm and 1 deg, and the fraction of gross errors (over 5 cm or 5 deg) flagged.
+pub fn reliability_lines(report: &EvalReport) -> String {
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}%", 100.0 * v));
+    let mut out = String::new();
+    for (name, s) in &report.solvers {
+        out.push_str(&format!(
+            "{name}: {} of {} poses flagged unreliable; reliable within 1 cm, 1 deg: {}; poses off by > 5 cm or 5 deg flagged: {}\n",
+            s.flagged,
+            report.n - s.failures,
+            pct(s.reliable_within_1cm_1deg),
+            pct(s.gross_errors_flagged)
         ));
     }
     out
@@ -349,29 +511,40 @@ fn csv_field(s: &str) -> String {
     }
 }
 
-/// One per-scan CSV row: `scene,scan_id,name,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure`.
+/// The CSV columns after the method's name.
+const CSV_TAIL: &str =
+    "e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,fit_score,coverage,reliable,top_length_mm,top_width_mm,failure";
+
+/// One per-scan CSV row: `scene,scan_id,name,` then [`CSV_TAIL`].
 fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverOutcome, ms: f64) {
     let (scene, scan_id, name) = (csv_field(scene), csv_field(scan_id), csv_field(name));
+    let opt = |v: Option<f64>, d: usize| v.map_or(String::new(), |v| format!("{v:.d$}"));
     match o {
         SolverOutcome::Solved {
             errors,
             residual_mm,
+            quality,
         } => out.push_str(&format!(
-            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},\n",
-            errors.e_te_cm, errors.e_re_deg, errors.e_re_nosym_deg,
+            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},{},{},{},{},{},\n",
+            errors.e_te_cm,
+            errors.e_re_deg,
+            errors.e_re_nosym_deg,
+            opt(quality.fit_score, 4),
+            opt(quality.coverage, 4),
+            quality.reliable,
+            opt(quality.top_mm.map(|t| t[0]), 1),
+            opt(quality.top_mm.map(|t| t[1]), 1),
         )),
         SolverOutcome::Failed(why) => out.push_str(&format!(
-            "{scene},{scan_id},{name},,,,,{ms:.2},{}\n",
+            "{scene},{scan_id},{name},,,,,{ms:.2},,,,,,{}\n",
             csv_field(why)
         )),
     }
 }
 
-/// Per-scan CSV: `scene,scan_id,solver,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,detect_ms,failure`.
+/// Per-scan CSV: `scene,scan_id,solver,` then [`CSV_TAIL`] (`ms` is the network's time).
 pub fn scans_csv(results: &[ScanResult]) -> String {
-    let mut out = String::from(
-        "scene,scan_id,solver,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,detect_ms,failure\n",
-    );
+    let mut out = format!("scene,scan_id,solver,{CSV_TAIL}\n");
     for r in results {
         for (solver, o) in &r.outcomes {
             csv_row(
@@ -519,6 +692,20 @@ impl MethodRun {
             .collect()
     }
 
+    /// (errors, quality) of the solved scans (optionally of `scene` only).
+    pub fn solved_quality(&self, scene: Option<&str>) -> Vec<(PoseErrors, Quality)> {
+        self.scans
+            .iter()
+            .filter(|r| scene.is_none_or(|s| s == r.scene))
+            .filter_map(|r| match &r.outcome {
+                SolverOutcome::Solved {
+                    errors, quality, ..
+                } => Some((*errors, *quality)),
+                SolverOutcome::Failed(_) => None,
+            })
+            .collect()
+    }
+
     /// Median time per scan over the scans it ran on (ms).
     pub fn median_ms(&self) -> Option<f64> {
         let mut t: Vec<f64> = self
@@ -610,6 +797,7 @@ pub fn evaluate_method(
                             Ok(errors) => SolverOutcome::Solved {
                                 errors,
                                 residual_mm,
+                                quality: Quality::default(),
                             },
                             Err(err) => SolverOutcome::Failed(format!("errors: {err}")),
                         }
@@ -625,9 +813,7 @@ pub fn evaluate_method(
 
 /// Per-scan CSV of any runs: `scene,scan_id,method,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure`.
 pub fn method_csv(runs: &[MethodRun]) -> String {
-    let mut out = String::from(
-        "scene,scan_id,method,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure\n",
-    );
+    let mut out = format!("scene,scan_id,method,{CSV_TAIL}\n");
     for run in runs {
         for r in &run.scans {
             csv_row(&mut out, &r.scene, &r.scan_id, &run.name, &r.outcome, r.ms);
@@ -672,17 +858,20 @@ pub fn method_report(runs: &[MethodRun], split: Split, model: &str, dataset: &st
     let mut scenes: BTreeMap<String, BTreeMap<String, SolverSummary>> = BTreeMap::new();
     for run in runs {
         let recs = run.records();
-        solvers.insert(run.name.clone(), solver_summary(&recs));
+        solvers.insert(
+            run.name.clone(),
+            solver_summary_with(&recs, &run.solved_quality(None)),
+        );
         let mut names: Vec<&str> = run.scans.iter().map(|r| r.scene.as_str()).collect();
         names.sort_unstable();
         names.dedup();
         for scene in names {
             let per: Vec<pose_metrics::ScanRecord> =
                 recs.iter().filter(|r| r.scene == scene).cloned().collect();
-            scenes
-                .entry(scene.to_string())
-                .or_default()
-                .insert(run.name.clone(), solver_summary(&per));
+            scenes.entry(scene.to_string()).or_default().insert(
+                run.name.clone(),
+                solver_summary_with(&per, &run.solved_quality(Some(scene))),
+            );
         }
     }
     EvalReport {

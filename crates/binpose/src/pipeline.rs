@@ -6,8 +6,9 @@ use anyhow::{bail, Context, Result};
 use bin_cloud::augment::crop_resize;
 use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
-use binpose_geom::refine::{refine_pose, RefineConfig};
+use binpose_geom::refine::{refine_pose, score_pose, FitQuality, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
+use binpose_geom::topsize::{refine_pose_free_size, top_guess_from_segments};
 use binpose_geom::BinDimensions;
 use binpose_geom::{pose_from_segments, Pose, Segment3};
 use candle_core::{Device, Tensor};
@@ -71,6 +72,26 @@ impl Detections {
     }
 }
 
+/// Where the top size a pose used came from.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum TopSource {
+    /// The user's (or the catalog's).
+    Given,
+    /// Estimated on the scan by the refinement (see `binpose_geom::topsize`); `measured` says
+    /// which of length and width were measured between two opposite rim edges (the other
+    /// kept the segments' guess: a side out of view).
+    Scan {
+        /// Length, width measured on the scan.
+        measured: [bool; 2],
+    },
+    /// Estimated from the segments alone (the robust solver's rectangle or the paper pose's
+    /// corners).
+    Segments,
+    /// Not known and not needed (the paper's procedure uses only the height).
+    Unknown,
+}
+
 /// A solved pose with how well it fits.
 #[derive(Clone, Debug)]
 pub struct Estimate {
@@ -82,8 +103,29 @@ pub struct Estimate {
     /// (robust solver: its own residual over its inliers; refined: RMS distance of the rim
     /// points to the fitted top plane).
     pub residual_mm: f64,
-    /// A warning about the estimate (e.g. refinement could not improve its start).
+    /// Outer `[length, width]` of the top the pose used (mm), when known.
+    pub top_mm: Option<[f64; 2]>,
+    /// Where `top_mm` came from.
+    pub top_source: TopSource,
+    /// How well the posed bin's rim fits the scan (`None` without a top size).
+    pub fit: Option<FitQuality>,
+    /// Whether the fit passes the reliability thresholds ([`RELIABLE_MIN_SCORE`],
+    /// [`RELIABLE_MIN_COVERAGE`], tuned on the validation split): a pose flagged unreliable
+    /// may be far off and should not be sent to a robot unchecked.
+    pub reliable: bool,
+    /// A warning about the estimate (e.g. refinement could not improve its start, or the
+    /// solver asked for failed and another one gave the pose).
     pub note: Option<String>,
+}
+
+/// A pose is reliable when the rim's fit score ([`FitQuality::score`]) is at least this...
+pub const RELIABLE_MIN_SCORE: f64 = 0.5;
+/// ... and the fraction of the outline covered by rim points at least this.
+pub const RELIABLE_MIN_COVERAGE: f64 = 0.6;
+
+/// Whether a fit passes the reliability thresholds.
+pub fn is_reliable(fit: Option<&FitQuality>) -> bool {
+    fit.is_some_and(|f| f.score >= RELIABLE_MIN_SCORE && f.coverage >= RELIABLE_MIN_COVERAGE)
 }
 
 /// A loaded model, ready to run on scans.
@@ -287,7 +329,8 @@ pub fn detections_from_input(
 }
 
 /// Solves the pose of a bin of `size` from detections; the refined solver also reads the
-/// scan's points (`cloud`, the full-resolution scan the detections came from).
+/// scan's points (`cloud`, the full-resolution scan the detections came from). Exactly the
+/// solver asked for: its failure is an error (see [`solve_with_fallback`]).
 pub fn solve(
     dets: &Detections,
     size: &BinSize,
@@ -300,24 +343,95 @@ pub fn solve(
             let pose = pose_from_segments(&segments, &dets.scores, size.height_mm)?;
             let top: Vec<Segment3> = segments.iter().take(4).copied().collect();
             let residual_mm = rim_residual_mm(&pose, &top, size);
-            Ok(Estimate {
-                pose,
-                solver,
-                residual_mm,
-                note: None,
-            })
+            let (top_mm, top_source) = match size.top_mm {
+                Some(t) => (Some(t), TopSource::Given),
+                None => (None, TopSource::Unknown),
+            };
+            Ok(scored(
+                cloud,
+                size.height_mm,
+                Estimate {
+                    pose,
+                    solver,
+                    residual_mm,
+                    top_mm,
+                    top_source,
+                    fit: None,
+                    reliable: false,
+                    note: None,
+                },
+            ))
         }
         SolverKind::Robust => {
             let fit = robust_fit(dets, size)?;
-            Ok(Estimate {
-                pose: fit.pose,
-                solver,
-                residual_mm: fit.residual_mm,
-                note: None,
-            })
+            let top_source = if size.top_mm.is_some() {
+                TopSource::Given
+            } else {
+                TopSource::Segments
+            };
+            Ok(scored(
+                cloud,
+                size.height_mm,
+                Estimate {
+                    pose: fit.pose,
+                    solver,
+                    residual_mm: fit.residual_mm,
+                    top_mm: Some(fit.top_size_mm),
+                    top_source,
+                    fit: None,
+                    reliable: false,
+                    note: None,
+                },
+            ))
         }
         SolverKind::Refined => refine(dets, size, cloud),
     }
+}
+
+/// The solver asked for, or when it fails the next one down (refined, robust, paper): a pose
+/// whenever any solver has one, with why in its note.
+pub fn solve_with_fallback(
+    dets: &Detections,
+    size: &BinSize,
+    solver: SolverKind,
+    cloud: &StructuredCloud,
+) -> Result<Estimate> {
+    let chain: &[SolverKind] = match solver {
+        SolverKind::Refined => &[SolverKind::Refined, SolverKind::Robust, SolverKind::Paper],
+        SolverKind::Robust => &[SolverKind::Robust, SolverKind::Paper],
+        SolverKind::Paper => &[SolverKind::Paper],
+    };
+    let mut failed: Vec<String> = Vec::new();
+    for &s in chain {
+        match solve(dets, size, s, cloud) {
+            Ok(mut e) => {
+                if !failed.is_empty() {
+                    let why = format!("{}; the {} solver's pose", failed.join("; "), s.name());
+                    e.note = Some(match e.note.take() {
+                        Some(n) => format!("{why}; {n}"),
+                        None => why,
+                    });
+                }
+                return Ok(e);
+            }
+            Err(err) => failed.push(format!("{} solver failed: {err:#}", s.name())),
+        }
+    }
+    bail!("no solver found a pose: {}", failed.join("; "))
+}
+
+/// Scores an estimate's pose against the scan when its top size is known, and sets
+/// `reliable`.
+fn scored(cloud: &StructuredCloud, height_mm: f64, mut e: Estimate) -> Estimate {
+    if e.fit.is_none() {
+        if let Some([l, w]) = e.top_mm {
+            if let Ok(bin) = BinDimensions::new(l, w, height_mm) {
+                e.fit = score_pose(cloud.points(), &e.pose, &bin, &RefineConfig::default()).ok();
+            }
+        }
+    }
+    e.reliable = is_reliable(e.fit.as_ref());
+    e
 }
 
 fn robust_fit(dets: &Detections, size: &BinSize) -> Result<binpose_geom::RobustFit> {
@@ -330,34 +444,33 @@ fn robust_fit(dets: &Detections, size: &BinSize) -> Result<binpose_geom::RobustF
     )?)
 }
 
-/// Refines the robust and the paper's poses against the scan and keeps the better fit.
+/// The first top-size guess for the refinement when the user gave none: the robust solver's
+/// rectangle, else the paper pose's corners.
+fn top_guess(
+    robust: &Result<binpose_geom::RobustFit>,
+    paper: &Result<Pose>,
+    dets: &Detections,
+) -> Option<[f64; 2]> {
+    if let Ok(fit) = robust {
+        return Some(fit.top_size_mm);
+    }
+    let pose = paper.as_ref().ok()?;
+    top_guess_from_segments(pose, &dets.segments(), &dets.scores)
+}
+
+/// Refines the robust and the paper's poses against the scan and keeps the better fit; with
+/// no top size given, estimates it on the scan first.
 fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<Estimate> {
     let robust = robust_fit(dets, size);
-    let top = match (size.top_mm, &robust) {
-        (Some(t), _) => t,
-        (None, Ok(fit)) => fit.top_size_mm,
-        (None, Err(e)) => bail!("the bin's top size is unknown and could not be estimated: {e}"),
-    };
-    let bin = BinDimensions::new(top[0], top[1], size.height_mm)?;
+    let paper = pose_from_segments(&dets.segments(), &dets.scores, size.height_mm)
+        .map_err(anyhow::Error::from);
     let mut starts: Vec<Pose> = Vec::new();
     if let Ok(fit) = &robust {
         starts.push(fit.pose);
     }
-    if let Ok(p) = pose_from_segments(&dets.segments(), &dets.scores, size.height_mm) {
-        starts.push(p);
+    if let Ok(p) = &paper {
+        starts.push(*p);
     }
-    // The network's long/short side assignment is the commonest gross error of a weak
-    // detector: also start from each pose turned 90 degrees about the bin's z axis, and let
-    // the fit to the scan decide.
-    let quarter = nalgebra::Rotation3::from_axis_angle(
-        &nalgebra::Vector3::z_axis(),
-        std::f64::consts::FRAC_PI_2,
-    );
-    let turned: Vec<Pose> = starts
-        .iter()
-        .map(|p| Pose::new(p.rotation * quarter, p.translation_mm))
-        .collect();
-    starts.extend(turned);
     if starts.is_empty() {
         bail!(
             "no starting pose: {}",
@@ -367,6 +480,151 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         );
     }
     let cfg = RefineConfig::default();
+    let weak = |r: &binpose_geom::refine::Refinement| {
+        r.fit.coverage < cfg.min_coverage || r.fit.score < cfg.min_score
+    };
+    // With a top given: refine with it; a weak fit may mean the sizes are a tape measure's
+    // (a few mm off), so then the top is also measured on the scan from the given one, and
+    // the better fit wins. Without one: measured on the scan from the segments' guess.
+    let (given_fit, guess) = match size.top_mm {
+        Some(t) => {
+            let bin = BinDimensions::new(t[0], t[1], size.height_mm)?;
+            let r = refine_known_size(cloud, starts.clone(), &bin, &cfg);
+            match r {
+                Ok(r) if !weak(&r) => (Some(r), None),
+                Ok(r) => (Some(r), Some(bin)),
+                Err(_) => (None, Some(bin)),
+            }
+        }
+        None => {
+            let Some(g) = top_guess(&robust, &paper, dets) else {
+                bail!("the bin's top size is unknown and the segments give no estimate of it");
+            };
+            (None, Some(BinDimensions::new(g[0], g[1], size.height_mm)?))
+        }
+    };
+    let measured = match guess {
+        Some(g) => {
+            let mut from = starts.clone();
+            if let Some(r) = &given_fit {
+                from.insert(0, r.pose);
+            }
+            match refine_free_size(cloud, &from, &g, &cfg) {
+                Ok(free) => {
+                    let bin = free.bin;
+                    let mut s2 = starts.clone();
+                    s2.insert(0, free.refinement.pose);
+                    refine_known_size(cloud, s2, &bin, &cfg).map(|r| {
+                        (
+                            r,
+                            [bin.length_mm, bin.width_mm],
+                            TopSource::Scan {
+                                measured: free.top.measured,
+                            },
+                        )
+                    })
+                }
+                Err(e) => Err(e),
+            }
+        }
+        None => Err(anyhow::anyhow!("not measured")),
+    };
+    let (r, top, top_source) = match (given_fit, measured, size.top_mm) {
+        (Some(g), Ok(m), Some(t)) => {
+            if m.0.fit.score > g.fit.score {
+                m
+            } else {
+                (g, t, TopSource::Given)
+            }
+        }
+        (Some(g), Err(_), Some(t)) => (g, t, TopSource::Given),
+        (_, Ok(m), _) => m,
+        (_, Err(e), _) => return Err(e),
+    };
+    let note = (!r.improved).then(|| {
+        format!(
+            "refinement did not improve the start (fit score {:.3}); the start pose is returned",
+            r.fit.score
+        )
+    });
+    Ok(Estimate {
+        pose: r.pose,
+        solver: SolverKind::Refined,
+        residual_mm: r.fit.inlier_rms_mm,
+        top_mm: Some(top),
+        top_source,
+        fit: Some(r.fit),
+        reliable: is_reliable(Some(&r.fit)),
+        note,
+    })
+}
+
+/// Height only: the pose and the top refined together from each start (no wide search; a
+/// score under a wrong top says little, so each start gets its own size estimate), the best
+/// final fit wins. No quarter turns: the measurement finds the long side wherever it lies.
+fn refine_free_size(
+    cloud: &StructuredCloud,
+    starts: &[Pose],
+    guess: &BinDimensions,
+    cfg: &RefineConfig,
+) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
+    let quick = RefineConfig {
+        min_coverage: 0.0,
+        min_score: 0.0,
+        ..cfg.clone()
+    };
+    let runs: Vec<_> = starts
+        .par_iter()
+        .map(|s| refine_pose_free_size(cloud.points(), cloud.width(), s, guess, &quick))
+        .collect();
+    let mut last_err = None;
+    let mut best: Option<binpose_geom::topsize::FreeSizeRefinement> = None;
+    for run in runs {
+        match run {
+            Ok(r) => {
+                if best
+                    .as_ref()
+                    .is_none_or(|b| r.refinement.fit.score > b.refinement.fit.score)
+                {
+                    best = Some(r);
+                }
+            }
+            Err(e) => last_err = Some(e),
+        }
+    }
+    best.ok_or_else(|| {
+        anyhow::anyhow!(
+            "refinement found no rim near the start: {}",
+            last_err.map_or(String::new(), |e| e.to_string())
+        )
+    })
+}
+
+/// The starts and each turned 90 degrees about the bin's z axis: the network's long/short
+/// side assignment is the commonest gross error of a weak detector, and the fit to the scan
+/// decides.
+fn with_quarter_turns(starts: &[Pose]) -> Vec<Pose> {
+    let quarter = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Vector3::z_axis(),
+        std::f64::consts::FRAC_PI_2,
+    );
+    let mut out = starts.to_vec();
+    out.extend(
+        starts
+            .iter()
+            .map(|p| Pose::new(p.rotation * quarter, p.translation_mm)),
+    );
+    out
+}
+
+/// Refines every start with a known top; the best fit wins.
+fn refine_known_size(
+    cloud: &StructuredCloud,
+    starts: Vec<Pose>,
+    bin: &BinDimensions,
+    cfg: &RefineConfig,
+) -> Result<binpose_geom::refine::Refinement> {
+    let starts = with_quarter_turns(&starts);
     // Pass 1: every start refined without the wide search of weak fits. Pass 2, only when the
     // best of those is weak: the full refinement (with the wide search) of each start in turn,
     // the given ones first, until one fits well. Most scans stop after pass 1, which keeps the
@@ -383,7 +641,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     // order, so the outcome does not depend on the thread count).
     let quick_runs: Vec<_> = starts
         .par_iter()
-        .map(|start| refine_pose(cloud.points(), start, &bin, &quick))
+        .map(|start| refine_pose(cloud.points(), start, bin, &quick))
         .collect();
     let mut results: Vec<Option<binpose_geom::refine::Refinement>> = Vec::new();
     let mut last_err = None;
@@ -399,7 +657,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     let mut best = pick_refinement(&results);
     if best.as_ref().is_none_or(is_weak) {
         for (k, start) in starts.iter().enumerate() {
-            match refine_pose(cloud.points(), start, &bin, &cfg) {
+            match refine_pose(cloud.points(), start, bin, cfg) {
                 Ok(r) => {
                     let better = results[k]
                         .as_ref()
@@ -416,23 +674,11 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             }
         }
     }
-    let Some(r) = best else {
-        bail!(
+    best.ok_or_else(|| {
+        anyhow::anyhow!(
             "refinement found no rim near the start: {}",
             last_err.map_or(String::new(), |e| e.to_string())
-        );
-    };
-    let note = (!r.improved).then(|| {
-        format!(
-            "refinement did not improve the start (fit score {:.3}); the start pose is returned",
-            r.fit.score
         )
-    });
-    Ok(Estimate {
-        pose: r.pose,
-        solver: SolverKind::Refined,
-        residual_mm: r.fit.inlier_rms_mm,
-        note,
     })
 }
 

@@ -3,7 +3,10 @@
 
 use bin_cloud::{Dataset, Split};
 use bin_synth::{write_dataset, DatasetSpec, SynthConfig};
-use binpose::evaluate::{evaluate_method, method_csv, method_report, MethodRun, SolverOutcome};
+use binpose::evaluate::{
+    evaluate_method, method_csv, method_report, reliability_rates, MethodRun, Quality, SizeInput,
+    SolverOutcome,
+};
 use binpose_geom::Pose;
 
 fn tiny_dataset(root: &std::path::Path) -> Dataset {
@@ -55,7 +58,12 @@ fn poses_are_scored_failures_counted_and_bad_scans_reported() {
         SolverOutcome::Solved {
             errors,
             residual_mm,
+            quality,
         } => {
+            assert!(
+                !quality.reliable && quality.fit_score.is_none(),
+                "{quality:?}"
+            );
             assert!((errors.e_te_cm - 2.0).abs() < 1e-9, "{errors:?}");
             assert!(errors.e_re_deg < 1e-6);
             assert_eq!(*residual_mm, 1.5);
@@ -80,4 +88,50 @@ fn poses_are_scored_failures_counted_and_bad_scans_reported() {
     let csv = method_csv(&[run]);
     assert_eq!(csv.lines().count(), 4);
     assert!(csv.lines().nth(2).unwrap().ends_with("no rim found"));
+}
+
+/// The reliability rates count what they say: reliable poses within 1 cm and 1 deg, and gross
+/// errors (over 5 cm or 5 deg) flagged.
+#[test]
+fn reliability_rates_count_reliable_and_flagged_poses() {
+    let e = |te: f64, re: f64| pose_metrics::PoseErrors {
+        e_te_cm: te,
+        e_re_deg: re,
+        e_re_nosym_deg: re,
+    };
+    let q = |reliable: bool| Quality {
+        reliable,
+        ..Quality::default()
+    };
+    let solved = [
+        (e(0.2, 0.3), q(true)),
+        (e(0.5, 1.5), q(true)),
+        (e(8.0, 1.0), q(false)),
+        (e(1.0, 9.0), q(true)),
+        (e(2.0, 2.0), q(false)),
+    ];
+    let (flagged, precision, recall) = reliability_rates(&solved);
+    assert_eq!(flagged, 2);
+    assert!((precision.unwrap() - 1.0 / 3.0).abs() < 1e-12);
+    assert!((recall.unwrap() - 0.5).abs() < 1e-12);
+    assert_eq!(reliability_rates(&[]), (0, None, None));
+}
+
+/// Nominal sizes are off by the error with every sign combination; height only gives no top.
+#[test]
+fn size_inputs() {
+    let top = Some([600.0, 400.0]);
+    assert_eq!(SizeInput::Full.top(top, 3), top);
+    assert_eq!(SizeInput::HeightOnly.top(top, 0), None);
+    let n = SizeInput::Nominal { error_mm: 10.0 };
+    let tops: Vec<[f64; 2]> = (0..4).map(|i| n.top(top, i).unwrap()).collect();
+    assert_eq!(
+        tops,
+        vec![
+            [610.0, 410.0],
+            [590.0, 410.0],
+            [610.0, 390.0],
+            [590.0, 390.0]
+        ]
+    );
 }

@@ -6,7 +6,9 @@ use std::path::Path;
 
 use bin_cloud::{Normalization, StructuredCloud};
 use binpose::model::{ModelCard, MODEL_FORMAT};
-use binpose::pipeline::{solve, BinSize, Estimator, SolverKind};
+use binpose::pipeline::{
+    solve, solve_with_fallback, BinSize, Detections, Estimator, SolverKind, TopSource,
+};
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use linedet3d::{Detector, DropoutRng, LetrConfig};
@@ -100,12 +102,23 @@ fn untrained_bundle_runs_end_to_end() {
         height_mm: 200.0,
         top_mm: Some([600.0, 400.0]),
     };
-    for solver in [SolverKind::Paper, SolverKind::Robust, SolverKind::Refined] {
-        // An untrained network may give degenerate segments: either a pose or a typed error,
-        // never a panic.
-        if let Ok(e) = solve(&dets, &size, solver, &cloud) {
+    // An untrained network's segments on a plane: with the fallback, a pose from some solver
+    // (a rotation) or one error naming every solver's reason, never a panic.
+    match solve_with_fallback(&dets, &size, SolverKind::Refined, &cloud) {
+        Ok(e) => {
             let r = e.pose.rotation.matrix();
             assert!((r.determinant() - 1.0).abs() < 1e-6);
+            assert!(
+                !e.reliable,
+                "a pose on a bare plane is never reliable: {:?}",
+                e.fit
+            );
+        }
+        Err(err) => {
+            let msg = format!("{err:#}");
+            for name in ["refined", "robust", "paper"] {
+                assert!(msg.contains(&format!("{name} solver failed")), "{msg}");
+            }
         }
     }
     // Every query of the same network on the same scan gives the same answer.
@@ -211,4 +224,138 @@ fn zoom_pass_runs_on_the_crop() {
     let zoomed = est.detect(&cloud).unwrap();
     assert_eq!(zoomed.segments_mm.len(), single.segments_mm.len());
     assert!(zoomed.segments_mm.iter().flatten().all(|v| v.is_finite()));
+}
+
+/// Synthetic scans (516 x 386, the published layout's working size) and their truth.
+fn synth_scans(n: usize, seed: u64) -> Vec<bin_synth::SynthSample> {
+    use bin_synth::generator::{render_view, sample_scene};
+    let cfg = bin_synth::SynthConfig::for_size(516, 386);
+    let grid = bin_synth::render::PixelGrid::full(&cfg.intrinsics);
+    (0..100u64)
+        .filter_map(|i| {
+            let scene = sample_scene(&cfg, seed * 1000 + i, 11, None);
+            render_view(&scene, &cfg, &grid, seed * 7919 + i, true).unwrap()
+        })
+        .take(n)
+        .collect()
+}
+
+/// The true edges with every endpoint moved by up to `noise_mm` on each axis (a fixed
+/// pattern), as detections.
+fn noisy_detections(truth: &[[f64; 6]; 4], noise_mm: f64, k: usize) -> Detections {
+    let segments_mm: Vec<[f64; 6]> = truth
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let mut out = *s;
+            for (j, v) in out.iter_mut().enumerate() {
+                let phase = ((i * 6 + j + 7 * k) as f64 * 2.399).sin();
+                *v += noise_mm * phase;
+            }
+            out
+        })
+        .collect();
+    Detections {
+        segments_mm,
+        scores: vec![0.95, 0.9, 0.85, 0.8],
+    }
+}
+
+fn errors_of(sample: &bin_synth::SynthSample, pose: &binpose_geom::Pose) -> (f64, f64) {
+    let m = &sample.truth.transform_bin_to_camera;
+    let r_gt = nalgebra::Matrix3::new(
+        m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+    );
+    let t_gt = nalgebra::Vector3::new(m[0][3], m[1][3], m[2][3]);
+    let e = pose_metrics::pose_errors(&r_gt, &t_gt, pose.rotation.matrix(), &pose.translation_mm)
+        .unwrap();
+    (e.e_te_cm, e.e_re_deg)
+}
+
+/// On rendered scans with segments 15 mm off (a good detector), every solver finds the pose;
+/// the refined solver to a few millimetres with the full size and with the height alone
+/// (then the top it estimates is the bin's), and its poses are flagged reliable.
+#[test]
+fn every_solver_finds_the_pose_from_noisy_segments() {
+    let scans = synth_scans(4, 3);
+    assert_eq!(scans.len(), 4);
+    for (k, s) in scans.iter().enumerate() {
+        let [l, w, h] = s.truth.bin_dims_mm;
+        let full = BinSize {
+            height_mm: h,
+            top_mm: Some([l.max(w), l.min(w)]),
+        };
+        let height_only = BinSize {
+            height_mm: h,
+            top_mm: None,
+        };
+        let dets = noisy_detections(&s.truth.segments_camera_mm, 15.0, k);
+        for solver in [SolverKind::Paper, SolverKind::Robust, SolverKind::Refined] {
+            let e = solve(&dets, &full, solver, &s.cloud)
+                .unwrap_or_else(|e| panic!("scan {k} {}: {e:#}", solver.name()));
+            let (te, re) = errors_of(s, &e.pose);
+            let (max_te, max_re) = match solver {
+                SolverKind::Refined => (0.5, 0.5),
+                _ => (3.0, 5.0),
+            };
+            assert!(
+                te < max_te && re < max_re,
+                "scan {k} {}: {te:.2} cm {re:.2} deg",
+                solver.name()
+            );
+            if solver == SolverKind::Refined {
+                assert!(e.reliable, "scan {k}: {:?}", e.fit);
+                assert_eq!(e.top_source, TopSource::Given);
+            }
+        }
+        let e = solve(&dets, &height_only, SolverKind::Refined, &s.cloud)
+            .unwrap_or_else(|e| panic!("scan {k} height only: {e:#}"));
+        let (te, re) = errors_of(s, &e.pose);
+        let top = e.top_mm.unwrap();
+        assert!(
+            te < 1.0 && re < 1.0,
+            "scan {k} height only: {te:.2} cm {re:.2} deg, top {top:?} of {:?}",
+            s.truth.bin_dims_mm
+        );
+        assert!(
+            matches!(e.top_source, TopSource::Scan { .. }),
+            "{:?}",
+            e.top_source
+        );
+        // An axis measured on the scan is the bin's outer rim to 2 cm (a flange up to 25 mm
+        // wide just below the rim may count into it).
+        if let TopSource::Scan { measured } = e.top_source {
+            let want = [l.max(w), l.min(w)];
+            for a in 0..2 {
+                if measured[a] {
+                    assert!(
+                        (top[a] - want[a]).abs() < 20.0,
+                        "scan {k}: top {top:?}, bin {want:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// Segments that give no pose (all at one point): the fallback names every solver's reason.
+#[test]
+fn fallback_reports_every_solver() {
+    let s = &synth_scans(1, 4)[0];
+    let c = s.truth.segments_camera_mm[0];
+    let dets = Detections {
+        segments_mm: vec![[c[0], c[1], c[2], c[0], c[1], c[2]]; 4],
+        scores: vec![0.9; 4],
+    };
+    let size = BinSize {
+        height_mm: s.truth.bin_height_mm,
+        top_mm: None,
+    };
+    let msg = format!(
+        "{:#}",
+        solve_with_fallback(&dets, &size, SolverKind::Refined, &s.cloud).unwrap_err()
+    );
+    for name in ["refined", "robust", "paper"] {
+        assert!(msg.contains(&format!("{name} solver failed")), "{msg}");
+    }
 }

@@ -5,9 +5,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use bin_cloud::BinCatalog;
 use binpose::model::default_model_dir;
-use binpose::pipeline::{solve, BinSize, Detections, Estimate, Estimator, SolverKind};
+use binpose::pipeline::{
+    solve_with_fallback, BinSize, Detections, Estimate, Estimator, SolverKind, TopSource,
+};
 use binpose::progress::{self, say};
 use binpose::render::{bin_box_edges_mm, draw_scan, write_scene_ply, Overlay};
+use binpose_geom::refine::FitQuality;
 use binpose_viz::Rgb;
 use serde::Serialize;
 
@@ -70,12 +73,21 @@ struct PredictionOut {
     translation_mm: [f64; 3],
     quaternion_wxyz: [f64; 4],
     segments: Vec<SegmentOut>,
+    /// The solver that gave the pose (another than asked for when that one failed: see
+    /// `note`).
     solver: &'static str,
     residual_mm: f64,
+    /// Whether the rim's fit to the scan passes the reliability thresholds.
+    reliable: bool,
+    /// The rim's fit to the scan (absent when the top size is unknown).
+    fit: Option<FitQuality>,
     #[serde(skip_serializing_if = "Option::is_none")]
     note: Option<String>,
     bin_height_mm: f64,
-    bin_top_mm: Option<[f64; 2]>,
+    /// `[length, width]` of the top the pose used (mm), when known.
+    top_mm: Option<[f64; 2]>,
+    /// Where `top_mm` came from: `given`, `scan` (measured, per axis), `segments`, `unknown`.
+    top_source: TopSource,
 }
 
 fn bin_size(args: &PredictArgs) -> Result<BinSize> {
@@ -162,12 +174,14 @@ pub fn run(args: PredictArgs) -> Result<()> {
             Ok(out) => say(
                 &bar,
                 format!(
-                    "{}  t = [{:.1}, {:.1}, {:.1}] mm  residual {:.1} mm",
+                    "{}  t = [{:.1}, {:.1}, {:.1}] mm  residual {:.1} mm  {}{}",
                     scan.display(),
                     out.translation_mm[0],
                     out.translation_mm[1],
                     out.translation_mm[2],
-                    out.residual_mm
+                    out.residual_mm,
+                    out.solver,
+                    if out.reliable { "" } else { "  NOT reliable" }
                 ),
             ),
             Err(e) => {
@@ -205,7 +219,7 @@ fn predict_one(
     let dets = est
         .detect(&cloud)
         .with_context(|| format!("{}", scan.display()))?;
-    let estimate = solve(&dets, size, args.solver, &cloud)
+    let estimate = solve_with_fallback(&dets, size, args.solver, &cloud)
         .with_context(|| format!("{}: pose", scan.display()))?;
     let out = prediction(scan, &dets, &estimate, size);
     if let Some(path) = output_path(&args.json, batch_stem, "json") {
@@ -267,9 +281,12 @@ fn prediction(scan: &Path, dets: &Detections, e: &Estimate, size: &BinSize) -> P
             .collect(),
         solver: e.solver.name(),
         residual_mm: e.residual_mm,
+        reliable: e.reliable,
+        fit: e.fit,
         note: e.note.clone(),
         bin_height_mm: size.height_mm,
-        bin_top_mm: size.top_mm,
+        top_mm: e.top_mm,
+        top_source: e.top_source,
     }
 }
 
@@ -303,6 +320,43 @@ fn print_prediction(p: &PredictionOut) -> Result<()> {
         )?;
     }
     out!("solver {}  residual {:.2} mm", p.solver, p.residual_mm)?;
+    match (&p.top_mm, &p.top_source) {
+        (Some([l, w]), src) => {
+            let how = match src {
+                TopSource::Given => "given".to_string(),
+                TopSource::Scan { measured } => format!(
+                    "estimated on the scan (length {}, width {})",
+                    if measured[0] {
+                        "measured"
+                    } else {
+                        "from the segments"
+                    },
+                    if measured[1] {
+                        "measured"
+                    } else {
+                        "from the segments"
+                    }
+                ),
+                TopSource::Segments => "estimated from the segments".to_string(),
+                TopSource::Unknown => "unknown".to_string(),
+            };
+            out!("top {l:.1} x {w:.1} mm, {how}")?;
+        }
+        (None, _) => out!("top size unknown")?,
+    }
+    match &p.fit {
+        Some(f) => out!(
+            "fit score {:.3}, coverage {:.2}: {}",
+            f.score,
+            f.coverage,
+            if p.reliable {
+                "reliable"
+            } else {
+                "NOT reliable (check the pose before using it)"
+            }
+        )?,
+        None => out!("fit: not scored (no top size): NOT reliable")?,
+    }
     if let Some(note) = &p.note {
         out!("note: {note}")?;
     }

@@ -1,0 +1,341 @@
+//! The bin's top size from the scan, for users who know only the bin's height.
+//!
+//! [`refine_pose_free_size`] starts from a pose and a guessed top size (from the segments:
+//! [`top_guess_from_segments`]) and alternates two steps until the size settles:
+//!
+//! 1. **Measure.** On the rim's top face (points within the plane band of the posed rim), for
+//!    each side and each along-side bin of [`RefineConfig::side_bin_mm`], the points' outward
+//!    distances from the posed side are grouped into runs with no gap over [`RUN_GAP_MM`]; the
+//!    run nearest the posed side is the rim (a neighbouring bin, a flange beyond a gap or
+//!    clutter farther out are other runs), and its outer end is the rim's outer edge there. A
+//!    robust line through those edges gives the side's offset; opposite offsets give the size
+//!    and the centre along that axis. Bands shrink from [`MEASURE_BANDS_MM`]'s first to its
+//!    last value.
+//! 2. **Refine.** [`refine_pose`] with the measured size.
+//!
+//! An axis is measured only when both of its sides are seen: a side whose edge samples touch
+//! the image's frame (the frame cuts the rim there, see the `image_width` argument) or with
+//! too few samples keeps the guess for that axis, and [`TopSizeEstimate::measured`] says so.
+
+use nalgebra::{Rotation3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::paper::top_k_by_score;
+use crate::refine::{
+    fit_side_line, is_valid, refine_pose, Geometry, RefineConfig, Refinement, SideBins, ToBin,
+};
+use crate::{BinDimensions, GeomError, Pose, Segment3};
+
+/// Largest gap (mm) between outward distances of one run of rim points.
+pub const RUN_GAP_MM: f64 = 10.0;
+
+/// In-plane bands of the measurement (mm), coarse to fine.
+pub const MEASURE_BANDS_MM: [f64; 4] = [80.0, 40.0, 20.0, 12.0];
+
+/// Smallest top side a measurement may return (mm): below it the estimate is kept.
+pub const MIN_TOP_SIDE_MM: f64 = 60.0;
+
+/// The measurement's plane band as a fraction of [`RefineConfig::plane_tolerance_mm`].
+pub const MEASURE_PLANE_FRACTION: f64 = 0.6;
+
+/// At most this many points are used by the measurement (a 2D stride over the image).
+const MEASURE_MAX_POINTS: usize = 200_000;
+
+/// Measure-and-refine rounds at most.
+const ROUNDS: usize = 4;
+
+/// A round that changes the size by less than this (mm) ends the loop.
+const SETTLED_MM: f64 = 0.5;
+
+/// A top size estimated from the scan.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TopSizeEstimate {
+    /// Outer length of the top (mm), along the pose's x axis.
+    pub length_mm: f64,
+    /// Outer width of the top (mm), along the pose's y axis.
+    pub width_mm: f64,
+    /// Whether the length and the width (in that order) were measured between two opposite
+    /// rim edges on the scan; `false`: the guess was kept for that axis (a side out of view,
+    /// cut by the frame or without enough points).
+    pub measured: [bool; 2],
+}
+
+/// The result of [`refine_pose_free_size`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FreeSizeRefinement {
+    /// The refinement with the estimated size.
+    pub refinement: Refinement,
+    /// The estimated size.
+    pub top: TopSizeEstimate,
+    /// The bin with the estimated top and the given height.
+    pub bin: BinDimensions,
+}
+
+/// A first guess of the top's `[length, width]` (mm) from a pose and the segments it came
+/// from: in the pose's frame each endpoint of the four best segments is a corner, so twice
+/// the median of `|x|` and of `|y|` over the endpoints. `None` when the values are not finite
+/// or below [`MIN_TOP_SIDE_MM`].
+pub fn top_guess_from_segments(
+    pose: &Pose,
+    segments: &[Segment3],
+    scores: &[f64],
+) -> Option<[f64; 2]> {
+    let inv = pose.isometry().inverse();
+    let keep: Vec<usize> = if scores.len() == segments.len() {
+        top_k_by_score(scores, 4)
+    } else {
+        (0..segments.len().min(4)).collect()
+    };
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for &i in &keep {
+        for p in [segments[i].p1, segments[i].p2] {
+            let q = inv * p;
+            xs.push(q.x.abs());
+            ys.push(q.y.abs());
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        if v.is_empty() || v.iter().any(|x| !x.is_finite()) {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        Some(if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        })
+    };
+    let l = 2.0 * median(&mut xs)?;
+    let w = 2.0 * median(&mut ys)?;
+    (l >= MIN_TOP_SIDE_MM && w >= MIN_TOP_SIDE_MM).then_some([l, w])
+}
+
+/// A point of the measurement: camera-frame mm and whether it lies on the image's frame.
+type Sample = ([f32; 3], bool);
+
+/// Valid points on a 2D stride, with whether each is within two strides of the image's
+/// frame. `image_width` 0 (or not dividing the point count) treats the points as unstructured:
+/// no point is on the frame.
+fn measurement_points(points: &[[f32; 3]], image_width: usize) -> Vec<Sample> {
+    let valid = points.iter().filter(|p| is_valid(p)).count().max(1);
+    let structured = image_width > 0 && points.len() % image_width == 0;
+    if !structured {
+        let stride = valid.div_ceil(MEASURE_MAX_POINTS).max(1);
+        return points
+            .iter()
+            .filter(|p| is_valid(p))
+            .step_by(stride)
+            .map(|p| (*p, false))
+            .collect();
+    }
+    let (w, h) = (image_width, points.len() / image_width);
+    let s = ((valid as f64 / MEASURE_MAX_POINTS as f64).sqrt().ceil() as usize).max(1);
+    let m = 2 * s;
+    let mut out = Vec::with_capacity(valid / (s * s) + 1);
+    for row in (0..h).step_by(s) {
+        for col in (0..w).step_by(s) {
+            let p = points[row * w + col];
+            if is_valid(&p) {
+                let frame = row < m || row + m >= h || col < m || col + m >= w;
+                out.push((p, frame));
+            }
+        }
+    }
+    out
+}
+
+/// What one side's measurement found: `(offset, support)` of its outer edge, or why not.
+enum SideEdge {
+    Found(f64),
+    /// Cut by the image's frame or too few edge samples.
+    Unseen,
+}
+
+/// Outer-edge offset of one side (mm, outward positive) at `band`.
+fn measure_side(
+    top: &[(Vector3<f64>, bool)],
+    geo: &Geometry,
+    side: usize,
+    band: f64,
+    cfg: &RefineConfig,
+) -> SideEdge {
+    let band_in = band + cfg.ring_inner_mm;
+    let Some(side_bins) = SideBins::new(geo, side, band, band_in, cfg) else {
+        return SideEdge::Unseen;
+    };
+    let nbins = side_bins.count;
+    let mut bins: Vec<Vec<(f64, bool)>> = vec![Vec::new(); nbins];
+    for (p, frame) in top {
+        if let Some((k, e)) = side_bins.locate(p) {
+            bins[k].push((e, *frame));
+        }
+    }
+    let mut samples = Vec::new();
+    let mut on_frame = 0usize;
+    for (k, bin) in bins.iter_mut().enumerate() {
+        if bin.is_empty() {
+            continue;
+        }
+        bin.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // Runs of outward distances; the one nearest the posed side is the rim.
+        let mut best: Option<(f64, usize)> = None; // (distance to 0, index of the run's end)
+        let mut lo = bin[0].0;
+        for i in 0..bin.len() {
+            let end = i + 1 == bin.len() || bin[i + 1].0 - bin[i].0 > RUN_GAP_MM;
+            if end {
+                let hi = bin[i].0;
+                let d = if lo <= 0.0 && hi >= 0.0 {
+                    0.0
+                } else {
+                    lo.abs().min(hi.abs())
+                };
+                if best.is_none_or(|b| d < b.0) {
+                    best = Some((d, i));
+                }
+                if i + 1 < bin.len() {
+                    lo = bin[i + 1].0;
+                }
+            }
+        }
+        if let Some((_, i)) = best {
+            let (e, frame) = bin[i];
+            if frame {
+                on_frame += 1;
+            } else {
+                samples.push((side_bins.centre(k), e));
+            }
+        }
+    }
+    // A side whose edge runs into the image's frame is cut: its true edge is not in view.
+    if on_frame * 5 > samples.len() + on_frame {
+        return SideEdge::Unseen;
+    }
+    let c = (band * 0.5).max(cfg.plane_tolerance_mm);
+    match fit_side_line(&samples, c) {
+        Some((alpha, _, support)) if support >= (0.25 * nbins as f64).max(4.0) => {
+            SideEdge::Found(alpha)
+        }
+        _ => SideEdge::Unseen,
+    }
+}
+
+/// One measurement at the shrinking bands: the updated half sizes and pose, and which axes
+/// were measured (at the last band).
+fn measure(
+    pts: &[Sample],
+    pose: &Pose,
+    half: [f64; 2],
+    height: f64,
+    cfg: &RefineConfig,
+) -> Result<(Pose, [f64; 2], [bool; 2]), GeomError> {
+    let mut pose = *pose;
+    let mut half = half;
+    let mut measured = [false; 2];
+    // A narrower plane band than the refinement's: a flange a few millimetres below the rim
+    // would otherwise widen the measured top.
+    let tol = MEASURE_PLANE_FRACTION * cfg.plane_tolerance_mm;
+    for band in MEASURE_BANDS_MM {
+        let geo = Geometry::new(&BinDimensions::new(2.0 * half[0], 2.0 * half[1], height)?)?;
+        // `Geometry` keeps length >= width; the measurement keeps the pose's axes.
+        let geo = Geometry {
+            half_l: half[0],
+            half_w: half[1],
+            ..geo
+        };
+        let to_bin = ToBin::new(&pose);
+        let top: Vec<(Vector3<f64>, bool)> = pts
+            .iter()
+            .filter_map(|(p, frame)| {
+                let b = to_bin.apply(p);
+                let out = (b.x.abs() - half[0]).max(b.y.abs() - half[1]);
+                ((b.z - geo.top_z).abs() <= tol
+                    && out <= band
+                    && out >= -(band + cfg.ring_inner_mm))
+                    .then_some((b, *frame))
+            })
+            .collect();
+        let edge = |side| measure_side(&top, &geo, side, band, cfg);
+        let mut shift = Vector3::zeros();
+        for axis in 0..2 {
+            match (edge(2 * axis), edge(2 * axis + 1)) {
+                (SideEdge::Found(plus), SideEdge::Found(minus)) => {
+                    let h = half[axis] + 0.5 * (plus + minus);
+                    if h.is_finite() && 2.0 * h >= MIN_TOP_SIDE_MM {
+                        half[axis] = h;
+                        shift[axis] = 0.5 * (plus - minus);
+                        measured[axis] = true;
+                    } else {
+                        measured[axis] = false;
+                    }
+                }
+                _ => measured[axis] = false,
+            }
+        }
+        pose = Pose::new(pose.rotation, pose.translation_mm + pose.rotation * shift);
+    }
+    Ok((pose, half, measured))
+}
+
+/// Refines a pose and the bin's top size together (see the module docs): `guess` is the bin
+/// with the height the user gave and a guessed top (length along the start's x axis);
+/// `image_width` is the scan's width when `points` is a row-major structured cloud (0 if not),
+/// which lets a side cut by the image's frame keep the guess instead of shrinking to the frame.
+///
+/// Errors as [`refine_pose`].
+pub fn refine_pose_free_size(
+    points: &[[f32; 3]],
+    image_width: usize,
+    initial: &Pose,
+    guess: &BinDimensions,
+    cfg: &RefineConfig,
+) -> Result<FreeSizeRefinement, GeomError> {
+    let height = guess.height_mm;
+    let pts = measurement_points(points, image_width);
+    let mut bin = *guess;
+    let mut r = refine_pose(points, initial, &bin, cfg)?;
+    // Later rounds start from a fitted pose: no search for weak fits there.
+    let quick = RefineConfig {
+        min_coverage: 0.0,
+        min_score: 0.0,
+        ..cfg.clone()
+    };
+    let mut measured = [false; 2];
+    for _ in 0..ROUNDS {
+        let half = [bin.length_mm / 2.0, bin.width_mm / 2.0];
+        let (pose, new_half, m) = measure(&pts, &r.pose, half, height, cfg)?;
+        measured = m;
+        let change = 2.0
+            * (new_half[0] - half[0])
+                .abs()
+                .max((new_half[1] - half[1]).abs());
+        // Keep the long side on x (`BinDimensions` orders length >= width).
+        let (pose, new_half, swapped) = if new_half[1] > new_half[0] {
+            let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+            (
+                Pose::new(pose.rotation * rz, pose.translation_mm),
+                [new_half[1], new_half[0]],
+                true,
+            )
+        } else {
+            (pose, new_half, false)
+        };
+        if swapped {
+            measured.swap(0, 1);
+        }
+        bin = BinDimensions::new(2.0 * new_half[0], 2.0 * new_half[1], height)?;
+        r = refine_pose(points, &pose, &bin, &quick)?;
+        if change < SETTLED_MM {
+            break;
+        }
+    }
+    Ok(FreeSizeRefinement {
+        refinement: r,
+        top: TopSizeEstimate {
+            length_mm: bin.length_mm,
+            width_mm: bin.width_mm,
+            measured,
+        },
+        bin,
+    })
+}
