@@ -22,6 +22,7 @@ pub mod error;
 pub mod exr;
 pub mod input;
 pub mod normalize;
+pub mod output;
 pub mod ply;
 pub mod resize;
 

@@ -62,6 +62,14 @@ pub enum GeomError {
         /// The value given.
         value: f64,
     },
+    /// A bin dimension outside [`crate::MIN_BIN_SIDE_MM`] - [`crate::MAX_BIN_SIDE_MM`].
+    #[error("bin {what} of {value} mm is outside the plausible range 10 mm - 5 m (check the units: millimetres)")]
+    ImplausibleBinSize {
+        /// "length", "width" or "height".
+        what: &'static str,
+        /// The value given.
+        value: f64,
+    },
     /// A 4x4 matrix or rotation that is not a rigid transform.
     #[error("not a rigid transform: {reason}")]
     NotRigid {

@@ -30,5 +30,5 @@ pub use paper::{
     COLLINEAR_RATIO, MERGED_POINTS, MIN_SEGMENT_LENGTH_MM, PAPER_SEGMENTS, PARALLEL_RATIO,
 };
 pub use pose::{Pose, RIGIDITY_TOLERANCE};
-pub use robust::{BinDimensions, RobustConfig, RobustFit};
+pub use robust::{BinDimensions, RobustConfig, RobustFit, MAX_BIN_SIDE_MM, MIN_BIN_SIDE_MM};
 pub use segment::{segments_from_lines, Normalization, Segment3};

@@ -202,6 +202,7 @@ pub(crate) fn validate_inputs(
             value: bin_height_mm,
         });
     }
+    crate::robust::check_plausible(bin_height_mm, "height")?;
     for (i, (s, &c)) in segments.iter().zip(scores).enumerate() {
         if !s.is_finite() {
             return Err(GeomError::NonFinite {

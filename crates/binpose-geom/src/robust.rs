@@ -45,11 +45,12 @@ impl BinDimensions {
     /// Dimensions checked to be positive and finite; the longer of the two top sides becomes the
     /// length.
     pub fn new(length_mm: f64, width_mm: f64, height_mm: f64) -> Result<Self, GeomError> {
-        check_positive(length_mm, "length")?;
-        check_positive(width_mm, "width")?;
         if !(height_mm.is_finite() && height_mm > 0.0) {
             return Err(GeomError::NonPositiveBinHeight { value: height_mm });
         }
+        check_plausible(height_mm, "height")?;
+        check_positive(length_mm, "length")?;
+        check_positive(width_mm, "width")?;
         Ok(Self {
             length_mm: length_mm.max(width_mm),
             width_mm: length_mm.min(width_mm),
@@ -90,11 +91,24 @@ impl BinDimensions {
     }
 }
 
+/// Smallest plausible bin dimension (mm): anything smaller is a unit mistake.
+pub const MIN_BIN_SIDE_MM: f64 = 10.0;
+/// Largest plausible bin dimension (mm).
+pub const MAX_BIN_SIDE_MM: f64 = 5000.0;
+
 fn check_positive(v: f64, what: &'static str) -> Result<(), GeomError> {
-    if v.is_finite() && v > 0.0 {
+    if !(v.is_finite() && v > 0.0) {
+        return Err(GeomError::NonPositiveBinSize { what, value: v });
+    }
+    check_plausible(v, what)
+}
+
+/// A positive bin dimension within [`MIN_BIN_SIDE_MM`] - [`MAX_BIN_SIDE_MM`].
+pub(crate) fn check_plausible(v: f64, what: &'static str) -> Result<(), GeomError> {
+    if (MIN_BIN_SIDE_MM..=MAX_BIN_SIDE_MM).contains(&v) {
         Ok(())
     } else {
-        Err(GeomError::NonPositiveBinSize { what, value: v })
+        Err(GeomError::ImplausibleBinSize { what, value: v })
     }
 }
 

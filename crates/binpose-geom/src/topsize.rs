@@ -35,8 +35,9 @@ pub const MEASURE_BANDS_MM: [f64; 4] = [80.0, 40.0, 20.0, 12.0];
 /// Smallest top side a measurement may return (mm): below it the estimate is kept.
 pub const MIN_TOP_SIDE_MM: f64 = 60.0;
 
-/// The measurement's plane band as a fraction of [`RefineConfig::plane_tolerance_mm`].
-pub const MEASURE_PLANE_FRACTION: f64 = 0.6;
+/// The measurement's plane band as a fraction of [`RefineConfig::plane_tolerance_mm`]
+/// (0.6 left too few rim points on the synthetic sensor's scans).
+pub const MEASURE_PLANE_FRACTION: f64 = 1.0;
 
 /// At most this many points are used by the measurement (a 2D stride over the image).
 const MEASURE_MAX_POINTS: usize = 200_000;
@@ -232,8 +233,9 @@ fn measure(
     let mut pose = *pose;
     let mut half = half;
     let mut measured = [false; 2];
-    // A narrower plane band than the refinement's: a flange a few millimetres below the rim
-    // would otherwise widen the measured top.
+    // The refinement's plane band (a narrower one, to keep a flange a few millimetres below
+    // the rim out, left too few points of a noisy sensor's rim; a flange within the band
+    // widens the measured top by its width).
     let tol = MEASURE_PLANE_FRACTION * cfg.plane_tolerance_mm;
     for band in MEASURE_BANDS_MM {
         let geo = Geometry::new(&BinDimensions::new(2.0 * half[0], 2.0 * half[1], height)?)?;

@@ -9,8 +9,7 @@
 //! read the model's tensors from it by name (the `optimizer.` ones are extra).
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use bin_cloud::Normalization;
 use candle_core::{DType, Device, Tensor};
@@ -260,23 +259,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(d) = dir {
         std::fs::create_dir_all(d).map_err(|e| TrainError::io(d, e))?;
     }
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| ckpt_err(path, "no file name".into()))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(file_name);
-    tmp_name.push(".tmp");
-    let tmp: PathBuf = match dir {
-        Some(d) => d.join(tmp_name),
-        None => PathBuf::from(tmp_name),
-    };
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-        f.write_all(bytes).map_err(|e| TrainError::io(&tmp, e))?;
-        f.sync_all().map_err(|e| TrainError::io(&tmp, e))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))?;
-    Ok(())
+    // The shared writer: staged in a private folder, the destination absent or a regular file,
+    // no planted link followed (see `bin_cloud::output`).
+    bin_cloud::output::write_output(path, bytes).map_err(|e| ckpt_err(path, e.to_string()))
 }
 
 fn f32_bytes(t: &Tensor) -> Result<Vec<u8>> {

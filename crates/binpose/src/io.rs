@@ -1,9 +1,9 @@
 //! Reading scans by format and writing outputs atomically.
 
-use std::io::Write;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use bin_cloud::output::Outputs;
 use bin_cloud::StructuredCloud;
 
 /// Scan file formats the CLI reads and writes.
@@ -56,8 +56,16 @@ pub struct Scan {
     pub non_finite_points: usize,
 }
 
-/// Reads a scan (EXR or PLY, detected from the file).
+/// Reads a scan (EXR or PLY, detected from the file). Only regular files (or links to them)
+/// are read: a FIFO, a device or a folder is refused before it is opened.
 pub fn read_scan(path: &Path) -> Result<Scan> {
+    let meta = std::fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
+    if !meta.is_file() {
+        bail!(
+            "{}: not a regular file (a folder, FIFO or device); give a scan file",
+            path.display()
+        );
+    }
     match ScanFormat::detect(path)? {
         ScanFormat::Exr => {
             let loaded = bin_cloud::read_exr(path)?;
@@ -87,53 +95,18 @@ pub fn read_scan(path: &Path) -> Result<Scan> {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so that
-/// readers never see a partial file and an existing file survives a failed write.
+/// Writes `bytes` to `path` through [`bin_cloud::output`]: staged in a private folder, then
+/// renamed over `path` (which must be absent or a regular file), so that readers never see a
+/// partial file, an existing file survives a failed write and no planted link is followed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic_with(path, |tmp| {
-        std::fs::File::create(tmp)
-            .and_then(|mut f| f.write_all(bytes).and_then(|()| f.sync_all()))
-            .with_context(|| format!("writing {}", tmp.display()))
-    })
+    Ok(bin_cloud::output::write_output(path, bytes)?)
 }
 
-/// Runs `write` on a temporary path beside `path`, then renames it to `path`; the temporary
-/// file is removed if `write` fails.
+/// Runs `write` on a staged path for `path` (see [`write_atomic`]), then moves it into place;
+/// nothing is left behind if `write` fails.
 pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
-    };
-    if !dir.is_dir() {
-        bail!(
-            "{}: the folder {} does not exist",
-            path.display(),
-            dir.display()
-        );
-    }
-    let name = path
-        .file_name()
-        .with_context(|| format!("{}: not a file path", path.display()))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".tmp{}", std::process::id()));
-    let tmp = dir.join(tmp_name);
-    // Keep the extension last so format-by-extension writers see the right one.
-    let tmp = match path.extension() {
-        Some(ext) => {
-            tmp.with_extension(format!("{}.{}", std::process::id(), ext.to_string_lossy()))
-        }
-        None => tmp,
-    };
-    if let Err(e) = write(&tmp) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
-    std::fs::rename(&tmp, path).with_context(|| {
-        let _ = std::fs::remove_file(&tmp);
-        format!(
-            "moving the finished output into place at {}",
-            path.display()
-        )
-    })
+    let mut out = Outputs::new();
+    let staged = out.stage_path(path)?;
+    write(&staged)?;
+    Ok(out.commit()?)
 }

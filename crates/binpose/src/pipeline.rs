@@ -281,9 +281,7 @@ pub fn input_tensor(
     scratch: &mut Vec<[f32; 3]>,
     device: &Device,
 ) -> Result<(Tensor, Normalization)> {
-    if cloud.valid_count() == 0 {
-        bail!("the scan has no valid points");
-    }
+    check_scan(cloud)?;
     let mut buf = vec![0f32; 3 * width * height];
     let (_, norm) =
         normalization.fit_normalize_resolved(cloud, width, height, scratch, &mut buf)?;
@@ -328,6 +326,28 @@ pub fn detections_from_input(
     })
 }
 
+/// Fewest valid points in front of the camera (z > 0) a scan needs for a pose: fewer cannot
+/// hold a bin's rim, and a pose from them would be made up.
+pub const MIN_SCAN_POINTS: usize = 300;
+
+/// Refuses a scan with fewer than [`MIN_SCAN_POINTS`] valid points in front of the camera.
+pub fn check_scan(cloud: &StructuredCloud) -> Result<()> {
+    let in_front = cloud
+        .points()
+        .iter()
+        .filter(|p| bin_cloud::is_valid_point(p) && p[2] > 0.0)
+        .count();
+    if in_front == 0 {
+        bail!("the scan has no valid points in front of the camera");
+    }
+    if in_front < MIN_SCAN_POINTS {
+        bail!(
+            "the scan has {in_front} valid point(s) in front of the camera, at least {MIN_SCAN_POINTS} are needed for a pose"
+        );
+    }
+    Ok(())
+}
+
 /// Solves the pose of a bin of `size` from detections; the refined solver also reads the
 /// scan's points (`cloud`, the full-resolution scan the detections came from). Exactly the
 /// solver asked for: its failure is an error (see [`solve_with_fallback`]).
@@ -337,6 +357,7 @@ pub fn solve(
     solver: SolverKind,
     cloud: &StructuredCloud,
 ) -> Result<Estimate> {
+    check_scan(cloud)?;
     let segments = dets.segments();
     match solver {
         SolverKind::Paper => {
@@ -541,7 +562,8 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         (_, Ok(m), _) => m,
         (_, Err(e), _) => return Err(e),
     };
-    let note = (!r.improved).then(|| {
+    // (A start measured on the scan is already fitted: not improving it is no news.)
+    let note = (!r.improved && top_source == TopSource::Given).then(|| {
         format!(
             "refinement did not improve the start (fit score {:.3}); the start pose is returned",
             r.fit.score
@@ -554,7 +576,10 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         top_mm: Some(top),
         top_source,
         fit: Some(r.fit),
-        reliable: is_reliable(Some(&r.fit)),
+        // A top axis not measured on the scan (a side out of view) leaves the centre along it
+        // to the segments' guess: never reliable.
+        reliable: is_reliable(Some(&r.fit))
+            && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1])),
         note,
     })
 }

@@ -276,18 +276,162 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
     }
     let seg = &v["segments"][0];
     assert!(seg["p1_mm"].is_array() && seg["p2_mm"].is_array() && seg["score"].is_number());
-    // The refined pose of this scan is within 2 cm of the ground truth.
-    let gt = &info["transform"];
-    let d: f64 = (0..3)
-        .map(|k| (v["translation_mm"][k].as_f64().unwrap() - gt[k][3].as_f64().unwrap()).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    assert!(d < 20.0, "translation off by {d} mm");
+    // The refined pose of this scan is within 5 mm and 0.5 deg of the ground truth, and says
+    // it is reliable.
+    let (d, angle) = pose_error(&v, &info["transform"]);
+    assert!(d < 5.0 && angle < 0.5, "off by {d} mm, {angle} deg");
+    assert_eq!(v["reliable"], true, "{v}");
+    assert_eq!(v["top_source"]["kind"], "given", "{v}");
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
     let ply_text = std::fs::read(&ply).unwrap();
     assert!(ply_text.starts_with(b"ply") && ply_text.windows(12).any(|w| w == b"element edge"));
     // Without a bin height the command refuses with one line.
     assert_one_line_error(&run(&["predict", scan.to_str().unwrap()]), "bin-height");
+
+    // The height alone: the top is measured on the scan, the pose as good.
+    let json2 = dir.path().join("height_only.json");
+    let out = run(&[
+        "predict",
+        scan.to_str().unwrap(),
+        "--bin-height",
+        &h,
+        "--json",
+        json2.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
+    assert_eq!(v["top_source"]["kind"], "scan", "{v}");
+    let (d, angle) = pose_error(&v, &info["transform"]);
+    assert!(
+        d < 10.0 && angle < 1.0,
+        "height only: off by {d} mm, {angle} deg"
+    );
+    // Implausible sizes are refused before anything runs.
+    let out = run(&[
+        "predict",
+        scan.to_str().unwrap(),
+        "--bin-height",
+        &h,
+        "--bin-top",
+        "1e20",
+        "1e20",
+    ]);
+    assert_one_line_error(&out, "plausible");
+}
+
+/// Translation (mm) and symmetric rotation (deg) error of a predicted JSON pose against a
+/// 4x4 ground truth.
+fn pose_error(v: &serde_json::Value, gt: &serde_json::Value) -> (f64, f64) {
+    let m = |a: &serde_json::Value, r: usize, c: usize| a[r][c].as_f64().expect("a number");
+    let t = &v["transform"];
+    let d = (0..3)
+        .map(|k| (m(t, k, 3) - m(gt, k, 3)).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    // trace(R_gt^T R) for the pose and its 180 degree twin about z (columns x, y negated).
+    let tr = |sign: f64| {
+        (0..3)
+            .map(|c| {
+                let s = if c < 2 { sign } else { 1.0 };
+                (0..3).map(|r| m(gt, r, c) * m(t, r, c) * s).sum::<f64>()
+            })
+            .sum::<f64>()
+    };
+    let angle = |tr: f64| ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    (d, angle(tr(1.0)).min(angle(tr(-1.0))))
+}
+
+/// Outputs never go through a planted link, a FIFO or a device; a command whose later output
+/// fails leaves the earlier ones as they were; batch mode names colliding stems apart and
+/// exits non-zero when a scan fails.
+#[cfg(unix)]
+#[test]
+fn outputs_refuse_links_and_special_files_and_batches_report_failures() {
+    let dir = tempfile::tempdir().unwrap();
+    let scans = repo().join("fixtures/scans");
+    let list: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scans.join("scans.json")).unwrap()).unwrap();
+    let info = &list["scans"][0];
+    let scan = scans.join(info["scan"].as_str().unwrap());
+    let h = info["bin_height_mm"].as_f64().unwrap().to_string();
+    let predict = |extra: &[&str]| {
+        let mut a = vec!["predict", scan.to_str().unwrap(), "--bin-height", &h];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    // A symlink as the output: refused, its target untouched.
+    let target = dir.path().join("target.txt");
+    std::fs::write(&target, b"keep").unwrap();
+    let link = dir.path().join("out.json");
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    assert_one_line_error(
+        &predict(&["--json", link.to_str().unwrap()]),
+        "symbolic link",
+    );
+    assert_eq!(std::fs::read(&target).unwrap(), b"keep");
+    assert!(std::fs::symlink_metadata(&link)
+        .unwrap()
+        .file_type()
+        .is_symlink());
+    // A device as the output: refused.
+    assert_one_line_error(&predict(&["--json", "/dev/null"]), "device");
+    // A later output that cannot be written: the earlier one is left as it was.
+    let a = dir.path().join("a.json");
+    std::fs::write(&a, b"old").unwrap();
+    let out = predict(&[
+        "--json",
+        a.to_str().unwrap(),
+        "--ply",
+        dir.path().join("missing/x.ply").to_str().unwrap(),
+    ]);
+    assert_one_line_error(&out, "does not exist");
+    assert_eq!(std::fs::read(&a).unwrap(), b"old");
+    // No staging folder is left behind.
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(".binpose-stage")
+        })
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+
+    // Batch: a scan and a PLY of the same stem, and a corrupt scan.
+    let batch = dir.path().join("batch");
+    std::fs::create_dir(&batch).unwrap();
+    std::fs::copy(&scan, batch.join("s.exr")).unwrap();
+    let conv = run(&[
+        "convert",
+        scan.to_str().unwrap(),
+        batch.join("s.ply").to_str().unwrap(),
+    ]);
+    assert!(
+        conv.status.success(),
+        "{}",
+        String::from_utf8_lossy(&conv.stderr)
+    );
+    std::fs::write(batch.join("broken.exr"), b"not an exr").unwrap();
+    let jdir = dir.path().join("json");
+    let out = run(&[
+        "predict",
+        batch.to_str().unwrap(),
+        "--bin-height",
+        &h,
+        "--json",
+        jdir.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success(), "a failed scan makes the batch fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("3 scans, 2 solved, 1 failed"), "{err}");
+    assert!(jdir.join("s.exr.json").exists() && jdir.join("s.ply.json").exists());
+    assert!(!jdir.join("broken.json").exists());
 }
 
 /// Standard output on a full device or a closed pipe: one line on stderr and a non-zero exit,

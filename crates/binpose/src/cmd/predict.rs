@@ -14,7 +14,9 @@ use binpose_geom::refine::FitQuality;
 use binpose_viz::Rgb;
 use serde::Serialize;
 
-use crate::io::{read_scan, write_atomic, write_atomic_with, ScanFormat};
+use bin_cloud::output::Outputs;
+
+use crate::io::{read_scan, ScanFormat};
 
 /// Arguments of `binpose predict`.
 ///
@@ -105,6 +107,8 @@ fn bin_size(args: &PredictArgs) -> Result<BinSize> {
                     .unwrap_or_default()
             );
         };
+        binpose_geom::BinDimensions::new(bin.outer_length_mm, bin.outer_width_mm, bin.height_mm)
+            .with_context(|| format!("bin model {id} of the catalog"))?;
         return Ok(BinSize {
             height_mm: bin.height_mm,
             top_mm: Some([bin.outer_length_mm, bin.outer_width_mm]),
@@ -123,6 +127,9 @@ fn bin_size(args: &PredictArgs) -> Result<BinSize> {
         Some(v) => bail!("--bin-top needs two positive numbers of mm, got {v:?}"),
         None => None,
     };
+    // The one plausibility check of bin sizes (10 mm - 5 m), before anything is computed.
+    let [l, w] = top_mm.unwrap_or([h, h]);
+    binpose_geom::BinDimensions::new(l, w, h)?;
     Ok(BinSize {
         height_mm: h,
         top_mm,
@@ -133,7 +140,18 @@ fn scans_in(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut scans: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading folder {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file() && ScanFormat::from_extension(p).is_some())
+        .filter(|p| ScanFormat::from_extension(p).is_some())
+        .filter(|p| {
+            // Links to files are followed; anything else with a scan's name is reported.
+            let ok = p.is_file();
+            if !ok {
+                note!(
+                    "binpose: skipping {}: not a regular file (a folder, FIFO, device or dangling link)",
+                    p.display()
+                );
+            }
+            ok
+        })
         .collect();
     scans.sort();
     if scans.is_empty() {
@@ -151,6 +169,8 @@ pub fn run(args: PredictArgs) -> Result<()> {
         est.set_zoom(p == 2);
     }
     if !args.scan.is_dir() {
+        let outs = [&args.json, &args.png, &args.ply];
+        Outputs::check_all(outs.iter().filter_map(|p| p.as_deref()))?;
         let out = predict_one(&mut est, &args.scan, &size, &args, None)?;
         print_prediction(&out)?;
         return Ok(());
@@ -165,12 +185,9 @@ pub fn run(args: PredictArgs) -> Result<()> {
         "{bar:40} {pos}/{len} scans {per_sec} eta {eta} {msg}",
     );
     let mut failures = 0usize;
-    for scan in &scans {
-        let stem = scan
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        match predict_one(&mut est, scan, &size, &args, Some(&stem)) {
+    let stems = output_stems(&scans);
+    for (scan, stem) in scans.iter().zip(&stems) {
+        match predict_one(&mut est, scan, &size, &args, Some(stem)) {
             Ok(out) => say(
                 &bar,
                 format!(
@@ -192,11 +209,43 @@ pub fn run(args: PredictArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    note!("binpose: {} scans, {} failed", scans.len(), failures);
-    if failures == scans.len() {
-        bail!("no scan in {} could be processed", args.scan.display());
+    note!(
+        "binpose: {} scans, {} solved, {} failed",
+        scans.len(),
+        scans.len() - failures,
+        failures
+    );
+    if failures > 0 {
+        bail!(
+            "{failures} of {} scans in {} failed (see the lines above); the others' outputs are written",
+            scans.len(),
+            args.scan.display()
+        );
     }
     Ok(())
+}
+
+/// Output stems of a batch: the file stem, or the whole file name where two scans share a
+/// stem (`a.exr` and `a.ply` write `a.exr.json` and `a.ply.json`).
+fn output_stems(scans: &[PathBuf]) -> Vec<String> {
+    let stem = |p: &PathBuf| {
+        p.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    scans
+        .iter()
+        .map(|p| {
+            let s = stem(p);
+            if scans.iter().filter(|q| stem(q) == s).count() > 1 {
+                p.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or(s)
+            } else {
+                s
+            }
+        })
+        .collect()
 }
 
 fn output_path(arg: &Option<PathBuf>, batch_stem: Option<&str>, ext: &str) -> Option<PathBuf> {
@@ -222,8 +271,11 @@ fn predict_one(
     let estimate = solve_with_fallback(&dets, size, args.solver, &cloud)
         .with_context(|| format!("{}: pose", scan.display()))?;
     let out = prediction(scan, &dets, &estimate, size);
+    // Every output of the scan is staged, and all are moved into place together at the end:
+    // a failure leaves every existing output as it was.
+    let mut outputs = Outputs::new();
     if let Some(path) = output_path(&args.json, batch_stem, "json") {
-        write_atomic(
+        outputs.stage_bytes(
             &path,
             (serde_json::to_string_pretty(&out)? + "\n").as_bytes(),
         )?;
@@ -252,13 +304,14 @@ fn predict_one(
             ],
             &caption,
         )?;
-        write_atomic_with(&path, |tmp| Ok(img.save_png(tmp)?))?;
+        img.save_png(&outputs.stage_path(&path)?)?;
     }
     if let Some(path) = output_path(&args.ply, batch_stem, "ply") {
         let mut lines = top4.clone();
         lines.extend_from_slice(&box_edges);
-        write_atomic_with(&path, |tmp| write_scene_ply(tmp, &cloud, &lines))?;
+        write_scene_ply(&outputs.stage_path(&path)?, &cloud, &lines)?;
     }
+    outputs.commit()?;
     Ok(out)
 }
 
