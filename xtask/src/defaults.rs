@@ -19,8 +19,11 @@ pub const VAL_SCENES: u32 = 5;
 pub const TEST_SCENES: u32 = 5;
 /// Views per scene.
 pub const VIEWS: u32 = 20;
-/// Master seed.
+/// Master seed (training stream, validation scenes).
 pub const SEED: u64 = 0;
+/// Seed of the test scenes: never used in development (the test split was regenerated with
+/// it once every threshold had been tuned on the validation split; see docs/results.md).
+pub const TEST_SEED: u64 = 20_261_217;
 /// Scan size (the reference's working size).
 pub const SIZE: (u32, u32) = (516, 386);
 
@@ -31,7 +34,7 @@ pub fn ensure_default_dataset(root: &Path) -> Result<()> {
         return Ok(());
     }
     eprintln!(
-        "{} is absent: rendering the default held-out scenes ({VAL_SCENES} val + {TEST_SCENES} test scenes x {VIEWS} views, seed {SEED})",
+        "{} is absent: rendering the default held-out scenes ({VAL_SCENES} val + {TEST_SCENES} test scenes x {VIEWS} views, seed {SEED}, test seed {TEST_SEED})",
         root.display()
     );
     let spec = DatasetSpec {
@@ -41,6 +44,7 @@ pub fn ensure_default_dataset(root: &Path) -> Result<()> {
         test_scenes: TEST_SCENES,
         views_per_scene: VIEWS,
         seed: SEED,
+        test_seed: Some(TEST_SEED),
         config: SynthConfig::for_size(SIZE.0, SIZE.1),
         previews: false,
         exr_compression: bin_synth::dataset::DEFAULT_EXR_COMPRESSION,

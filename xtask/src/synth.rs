@@ -25,6 +25,10 @@ pub struct SynthArgs {
     /// Master seed (the same seed gives byte-identical files).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Seed of the test scenes (default: the default dataset's held-out test seed, never used
+    /// in development; pass the same value as --seed for the master seed).
+    #[arg(long, default_value_t = crate::defaults::TEST_SEED)]
+    pub test_seed: u64,
     /// Held-out test scenes.
     #[arg(long, default_value_t = 0)]
     pub test_scenes: u32,
@@ -45,6 +49,74 @@ pub struct SynthArgs {
     /// Camera-to-rim distance range in mm (default 700 1800).
     #[arg(long, num_args = 2, value_names = ["NEAR", "FAR"])]
     pub distance_mm: Option<Vec<f64>>,
+    /// A named, seeded stress set instead of the default scene distribution: 5 test scenes x
+    /// 20 views in the published layout, seeded by the name (OUT is then the set's folder).
+    /// The other options above it override its settings.
+    #[arg(long, value_enum)]
+    pub stress: Option<Stress>,
+}
+
+/// Named stress conditions of `cargo xtask synth --stress` (see docs/refinement.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Stress {
+    /// Close views: camera 500-900 mm from the rim, 20-40% of the rim outside the frame.
+    Close,
+    /// Clutter above the rim: every clutter object taller than the rim, up to 20 of them.
+    TallClutter,
+    /// A second bin beside the first: distractors are bins, up to 4.
+    Neighbour,
+    /// Dark bins with few returns: 20-40% of pixels drop out, noise 1-3 mm, large holes.
+    Dark,
+    /// Oblique views: the camera up to 40 deg off the bin's axis, from far.
+    Oblique,
+}
+
+impl Stress {
+    /// The set's name and seed.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stress::Close => "close",
+            Stress::TallClutter => "tall-clutter",
+            Stress::Neighbour => "neighbour",
+            Stress::Dark => "dark",
+            Stress::Oblique => "oblique",
+        }
+    }
+
+    /// A seed of the set's own (the bytes of its name), apart from every development seed.
+    pub fn seed(self) -> u64 {
+        self.name().bytes().fold(0x5757_5eed_u64, |h, b| {
+            h.wrapping_mul(0x100_0000_01b3) ^ u64::from(b)
+        })
+    }
+
+    /// The generator configuration of the set, from the default one.
+    pub fn apply(self, c: &mut SynthConfig) {
+        match self {
+            Stress::Close => {
+                c.view.distance_mm = (500.0, 900.0);
+                c.view.max_rim_outside_fraction = 0.4;
+            }
+            Stress::TallClutter => {
+                c.scene.max_clutter = 20;
+                c.scene.tall_clutter_probability = 1.0;
+            }
+            Stress::Neighbour => {
+                c.scene.max_distractors = 4;
+                c.scene.distractor_bin_probability = 1.0;
+            }
+            Stress::Dark => {
+                c.sensor.dropout_probability = (0.2, 0.4);
+                c.sensor.noise_at_working_range_mm = (1.0, 3.0);
+                c.sensor.max_blobs = 10;
+                c.sensor.blob_radius_fraction = (0.03, 0.08);
+            }
+            Stress::Oblique => {
+                c.view.max_tilt_deg = 40.0;
+                c.view.distance_mm = (1200.0, 2200.0);
+            }
+        }
+    }
 }
 
 fn parse_compression(s: &str) -> anyhow::Result<ExrCompression> {
@@ -80,6 +152,9 @@ fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     let (w, h) = parse_size(&args.size)?;
     let mut config = SynthConfig::for_size(w, h);
+    if let Some(st) = args.stress {
+        st.apply(&mut config);
+    }
     if let Some(f) = args.max_rim_outside {
         if !(0.0..1.0).contains(&f) {
             bail!("--max-rim-outside must be in [0, 1), got {f}");
@@ -94,18 +169,28 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
             _ => bail!("--distance-mm needs NEAR FAR in mm with 0 < NEAR < FAR, got {d:?}"),
         }
     }
+    let (train_scenes, val_scenes, test_scenes, test_seed) = match args.stress {
+        Some(st) => (0, 0, 5, st.seed()),
+        None => (
+            args.scenes,
+            args.val_scenes,
+            args.test_scenes,
+            args.test_seed,
+        ),
+    };
     let spec = DatasetSpec {
         root: args.out.clone(),
-        train_scenes: args.scenes,
-        val_scenes: args.val_scenes,
-        test_scenes: args.test_scenes,
+        train_scenes,
+        val_scenes,
+        test_scenes,
         views_per_scene: args.views,
         seed: args.seed,
+        test_seed: Some(test_seed),
         config,
         previews: args.previews,
         exr_compression: parse_compression(&args.exr_compression)?,
     };
-    let total = (args.scenes + args.val_scenes + args.test_scenes) as u64 * args.views as u64;
+    let total = (train_scenes + val_scenes + test_scenes) as u64 * args.views as u64;
     let bar = ProgressBar::new(total);
     bar.set_style(
         ProgressStyle::with_template(

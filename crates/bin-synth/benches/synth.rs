@@ -71,6 +71,7 @@ fn bench_dataset(c: &mut Criterion) {
                 test_scenes: 0,
                 views_per_scene: 5,
                 seed,
+                test_seed: None,
                 config: SynthConfig::default(),
                 previews: false,
                 exr_compression: bin_synth::dataset::DEFAULT_EXR_COMPRESSION,

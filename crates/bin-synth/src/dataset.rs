@@ -51,6 +51,10 @@ pub struct DatasetSpec {
     pub views_per_scene: u32,
     /// Master seed.
     pub seed: u64,
+    /// Seed of the test scenes instead of `seed` (`None`: `seed`): keeps the held-out test
+    /// split apart from every seed used in development.
+    #[serde(default)]
+    pub test_seed: Option<u64>,
     /// Generator configuration (its intrinsics give the scan size).
     pub config: SynthConfig,
     /// Also write preview PNGs.
@@ -122,8 +126,12 @@ pub fn plan_scenes(spec: &DatasetSpec) -> Vec<PlannedScene> {
         .zip([spec.train_scenes, spec.val_scenes, spec.test_scenes])
         .enumerate()
     {
+        let split_seed = match (*split, spec.test_seed) {
+            ("test", Some(t)) => t,
+            _ => spec.seed,
+        };
         for k in 0..n {
-            let scene_seed = derive_seed(spec.seed, &[tag as u64, k as u64, 0]);
+            let scene_seed = derive_seed(split_seed, &[tag as u64, k as u64, 0]);
             let scene = sample_scene(&spec.config, scene_seed, next_id, Some(style_seed));
             if scene.bin.id == next_id {
                 next_id += 1;
@@ -132,7 +140,7 @@ pub fn plan_scenes(spec: &DatasetSpec) -> Vec<PlannedScene> {
                 split,
                 dir: format!("synth_{split}_{k:04}"),
                 scene,
-                views_seed: derive_seed(spec.seed, &[tag as u64, k as u64, 1]),
+                views_seed: derive_seed(split_seed, &[tag as u64, k as u64, 1]),
             });
         }
     }

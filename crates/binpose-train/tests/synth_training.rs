@@ -62,6 +62,7 @@ fn dataset_on_disk_alone_and_mixed_with_the_stream() {
         test_scenes: 1,
         views_per_scene: 2,
         seed: 5,
+        test_seed: None,
         config: SynthConfig::for_size(64, 48),
         previews: false,
         exr_compression: bin_cloud::ExrCompression::Rle,

@@ -17,6 +17,7 @@ fn tiny_dataset(root: &std::path::Path) -> Dataset {
         test_scenes: 1,
         views_per_scene: 3,
         seed: 7,
+        test_seed: None,
         config: SynthConfig::for_size(128, 96),
         previews: false,
         exr_compression: bin_cloud::ExrCompression::Zip16,
