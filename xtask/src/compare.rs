@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use binpose::evaluate::{
-    method_csv, solver_summary, write_method_cdf_plots, MethodRun, SolverSummary,
+    method_csv, solver_summary_with, write_method_cdf_plots, MethodRun, SolverSummary,
 };
 use binpose::model::default_model_dir;
 use binpose::pipeline::SolverKind;
@@ -83,13 +83,13 @@ pub fn run(args: CompareArgs) -> Result<()> {
     let mut rows: Vec<Row<'_>> = Vec::new();
     let whats: [&'static str; 3] = [
         "LeTR 3D, the paper's pose procedure on the 4 best segments",
-        "LeTR 3D, robust consensus solver (binpose-geom)",
+        "LeTR 3D, robust solver (binpose-geom: consensus fit, else the robust rectangle fit)",
         "LeTR 3D, robust/paper pose refined on the scan (default of `predict`)",
     ];
     for (run, what) in letr.iter().zip(whats) {
         rows.push(Row {
             run,
-            summary: solver_summary(&run.records()),
+            summary: solver_summary_with(&run.records(), &run.solved_quality(None)),
             training: letr_train.clone(),
             what,
         });
@@ -102,7 +102,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
         };
         rows.push(Row {
             run,
-            summary: solver_summary(&run.records()),
+            summary: solver_summary_with(&run.records(), &run.solved_quality(None)),
             training: cnn_train.clone(),
             what,
         });
@@ -115,7 +115,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
         };
         rows.push(Row {
             run,
-            summary: solver_summary(&run.records()),
+            summary: solver_summary_with(&run.records(), &run.solved_quality(None)),
             training: "none".to_string(),
             what,
         });
@@ -238,9 +238,12 @@ fn markdown(m: &MarkdownInput<'_>) -> String {
     let _ = writeln!(s, "## Measured here\n");
     let _ = writeln!(
         s,
-        "| method | e_TE mean (cm) | e_TE median | e_RE mean (deg) | e_RE median | within 1 cm, 1 deg | 2 cm, 2 deg | 5 cm, 5 deg | failures | time / scan (ms, median) | training |"
+        "| method | e_TE mean (cm) | e_TE median | max | e_RE mean (deg) | e_RE median | max | within 1 cm, 1 deg | 2 cm, 2 deg | 5 cm, 5 deg | failures | flagged | time / scan (ms, median) | training |"
     );
-    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    let _ = writeln!(
+        s,
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"
+    );
     let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
     for r in m.rows {
         let w: Vec<String> = r
@@ -251,14 +254,25 @@ fn markdown(m: &MarkdownInput<'_>) -> String {
             .collect();
         let _ = writeln!(
             s,
-            "| `{}` | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| `{}` | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.run.name,
             f(r.summary.mean_ete_cm),
             f(r.summary.median_ete_cm),
+            f(r.summary.max_ete_cm),
             f(r.summary.mean_ere_deg),
             f(r.summary.median_ere_deg),
+            f(r.summary.max_ere_deg),
             w.join(" | "),
             r.summary.failures,
+            if r.run
+                .solved_quality(None)
+                .iter()
+                .any(|(_, q)| q.fit_score.is_some())
+            {
+                r.summary.flagged.to_string()
+            } else {
+                "-".to_string()
+            },
             r.run
                 .median_ms()
                 .map_or("-".to_string(), |t| format!("{t:.1}")),
@@ -279,7 +293,15 @@ fn markdown(m: &MarkdownInput<'_>) -> String {
          procedure is given its height. Time: per scan with the scan already in memory (reading \
          the EXR is not counted), the network (resize, normalise, forward) plus the solver for \
          LeTR 3D, on this machine with the default thread count; a refined row includes the \
-         time of the method it starts from.\n"
+         time of the method it starts from. Flagged: poses `predict` marks unreliable (fit \
+         score and rim coverage below the thresholds of `binpose::pipeline`; an unrefined pose \
+         is scored against the scan too and is never that close; `-`: the baselines' runs are \
+         not scored).\n\n\
+         Tuned on what: every threshold and design choice (the network's levers and stopping \
+         point, the refinement's bands and search, the robust solver, the reliability \
+         thresholds) was set on the validation split (`synth_val_*`, master seed 0); the default \
+         test split is rendered with its own seed (`TEST_SEED` in `xtask/src/defaults.rs`), \
+         never used in development, and was run only for these figures.\n"
     );
     let _ = writeln!(
         s,

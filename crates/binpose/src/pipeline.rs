@@ -239,6 +239,7 @@ impl Estimator {
 
     /// Runs the network on a scan: segments in camera-frame mm with their scores.
     pub fn detect(&mut self, cloud: &StructuredCloud) -> Result<Detections> {
+        check_scan(cloud)?;
         let first = self.detect_once(cloud)?;
         if !self.zoom {
             return Ok(first);
@@ -281,7 +282,9 @@ pub fn input_tensor(
     scratch: &mut Vec<[f32; 3]>,
     device: &Device,
 ) -> Result<(Tensor, Normalization)> {
-    check_scan(cloud)?;
+    if cloud.valid_count() == 0 {
+        bail!("the scan has no valid points");
+    }
     let mut buf = vec![0f32; 3 * width * height];
     let (_, norm) =
         normalization.fit_normalize_resolved(cloud, width, height, scratch, &mut buf)?;

@@ -235,6 +235,41 @@ impl LetrConfig {
         if self.num_queries == 0 {
             return bad("num_queries must be positive".into());
         }
+        // Bounds on every size a card gives, checked before anything is allocated: a hostile
+        // or mistyped card must be an error, not an allocation of terabytes.
+        for (name, v, lo, hi) in [
+            (
+                "input_width",
+                self.input_width,
+                MIN_INPUT_SIDE,
+                MAX_INPUT_SIDE,
+            ),
+            (
+                "input_height",
+                self.input_height,
+                MIN_INPUT_SIDE,
+                MAX_INPUT_SIDE,
+            ),
+            ("hidden_dim", self.hidden_dim, 2, MAX_WIDTH),
+            ("second_hidden_dim", self.second_hidden_dim, 2, MAX_WIDTH),
+            ("dim_feedforward", self.dim_feedforward, 1, MAX_FEEDFORWARD),
+            (
+                "second_dim_feedforward",
+                self.second_dim_feedforward,
+                1,
+                MAX_FEEDFORWARD,
+            ),
+            ("backbone_width", self.backbone_width, 1, MAX_WIDTH),
+            ("enc_layers", self.enc_layers, 1, MAX_LAYERS),
+            ("dec_layers", self.dec_layers, 1, MAX_LAYERS),
+            ("second_enc_layers", self.second_enc_layers, 1, MAX_LAYERS),
+            ("second_dec_layers", self.second_dec_layers, 1, MAX_LAYERS),
+            ("num_queries", self.num_queries, 1, MAX_QUERIES),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return bad(format!("{name} must be within {lo}..={hi}, got {v}"));
+            }
+        }
         if stage == 2 {
             if self.layer2_num >= self.num_stages {
                 return bad(format!(
@@ -260,6 +295,19 @@ impl LetrConfig {
         Ok(())
     }
 }
+
+/// Smallest network input side (px): the backbone's 32x downsampling must leave a cell.
+pub const MIN_INPUT_SIDE: usize = 32;
+/// Largest network input side (px): the published scans' full resolution.
+pub const MAX_INPUT_SIDE: usize = 2064;
+/// Largest transformer or backbone width.
+pub const MAX_WIDTH: usize = 4096;
+/// Largest feed-forward width.
+pub const MAX_FEEDFORWARD: usize = 16_384;
+/// Most encoder or decoder layers.
+pub const MAX_LAYERS: usize = 24;
+/// Most queries.
+pub const MAX_QUERIES: usize = 1000;
 
 fn check_transformer(prefix: &str, d: usize, heads: usize, dec: usize, p: f64) -> Result<()> {
     if d == 0 || d % 2 != 0 {
