@@ -119,9 +119,9 @@ pub struct Estimate {
 }
 
 /// A pose is reliable when the rim's fit score ([`FitQuality::score`]) is at least this...
-pub const RELIABLE_MIN_SCORE: f64 = 0.45;
+pub const RELIABLE_MIN_SCORE: f64 = 0.7;
 /// ... and the fraction of the outline covered by rim points at least this.
-pub const RELIABLE_MIN_COVERAGE: f64 = 0.9;
+pub const RELIABLE_MIN_COVERAGE: f64 = 0.7;
 
 /// Whether a fit passes the reliability thresholds.
 pub fn is_reliable(fit: Option<&FitQuality>) -> bool {
