@@ -296,8 +296,8 @@ impl LetrConfig {
     }
 }
 
-/// Smallest network input side (px): the backbone's 32x downsampling must leave a cell.
-pub const MIN_INPUT_SIDE: usize = 32;
+/// Smallest network input side (px): the backbone's downsampling must leave cells to attend over.
+pub const MIN_INPUT_SIDE: usize = 16;
 /// Largest network input side (px): the published scans' full resolution.
 pub const MAX_INPUT_SIDE: usize = 2064;
 /// Largest transformer or backbone width.
