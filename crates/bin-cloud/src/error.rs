@@ -86,7 +86,29 @@ impl CloudError {
     pub fn format(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         CloudError::Format {
             path: path.into(),
-            message: message.into(),
+            message: one_line(&message.into()),
         }
     }
+}
+
+/// Longest message kept from a file or a parser (characters).
+const MAX_MESSAGE_CHARS: usize = 300;
+
+/// A message that may quote a file's bytes, made safe for a terminal and one line long:
+/// control characters (newlines, carriage returns, escapes) are shown escaped, and the text is
+/// cut at [`MAX_MESSAGE_CHARS`].
+pub fn one_line(message: &str) -> String {
+    let mut out = String::new();
+    for (n, c) in message.trim_end().chars().enumerate() {
+        if n >= MAX_MESSAGE_CHARS {
+            out.push_str("...");
+            break;
+        }
+        if c.is_control() {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }

@@ -234,9 +234,71 @@ fn get_index(e: &DefaultElement, key: &str) -> Option<u32> {
     }
 }
 
+/// At most this many bytes of a PLY header are read for the duplicate-property check.
+const MAX_HEADER_BYTES: usize = 64 * 1024;
+
+/// A name from a file, for messages: control characters escaped, at most 64 characters.
+fn printable(name: &str) -> String {
+    let mut out: String = name
+        .chars()
+        .take(64)
+        .flat_map(char::escape_default)
+        .collect();
+    if name.chars().count() > 64 {
+        out.push_str("...");
+    }
+    out
+}
+
+/// The header's text, line by line: no property declared twice in one element (a reader keyed
+/// by name would silently shift every column after it).
+fn check_header_text(path: &Path) -> Result<(), CloudError> {
+    use std::io::Read;
+    let f = std::fs::File::open(path).map_err(|e| CloudError::io(path, e))?;
+    let mut buf = Vec::new();
+    f.take(MAX_HEADER_BYTES as u64)
+        .read_to_end(&mut buf)
+        .map_err(|e| CloudError::io(path, e))?;
+    let text = String::from_utf8_lossy(&buf);
+    let mut element = String::new();
+    let mut seen: Vec<String> = Vec::new();
+    for line in text.split(['\n', '\r']) {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        match words.first().copied() {
+            Some("end_header") => return Ok(()),
+            Some("element") => {
+                element = words.get(1).copied().unwrap_or_default().to_string();
+                seen.clear();
+            }
+            Some("property") => {
+                if let Some(name) = words.last() {
+                    if seen.iter().any(|s| s == name) {
+                        return Err(CloudError::format(
+                            path,
+                            format!(
+                                "PLY element {} declares property {} twice",
+                                printable(&element),
+                                printable(name)
+                            ),
+                        ));
+                    }
+                    seen.push((*name).to_string());
+                }
+            }
+            _ => {}
+        }
+    }
+    Err(CloudError::format(
+        path,
+        format!("PLY header: no end_header in the first {MAX_HEADER_BYTES} bytes"),
+    ))
+}
+
 /// Reads a PLY point cloud (ASCII or binary): the `vertex` element's `x y z` (any scalar
 /// type), its colours if any, `edge` pairs if any, and the grid from `obj_info num_cols` /
 /// `num_rows`. Element counts are checked against [`MAX_CLOUD_POINTS`] before reading.
+/// Every element's count is bounded by the file's size, an element without properties must
+/// be empty, and no element may declare a property twice.
 pub fn read_ply(path: &Path) -> Result<PlyCloud, CloudError> {
     let parser = Parser::<DefaultElement>::new();
     let header = {
@@ -257,7 +319,33 @@ pub fn read_ply(path: &Path) -> Result<PlyCloud, CloudError> {
             ));
         }
     }
+    check_header_text(path)?;
+    let file_len = std::fs::metadata(path)
+        .map_err(|e| CloudError::io(path, e))?
+        .len();
     for (name, def) in header.elements.iter() {
+        // Every element costs memory per entry: one without properties (no bytes in the
+        // payload) or with more entries than the file has bytes is a forged header.
+        if def.count > 0 && def.properties.is_empty() {
+            return Err(CloudError::format(
+                path,
+                format!(
+                    "PLY element {} declares {} entries and no properties",
+                    printable(name),
+                    def.count
+                ),
+            ));
+        }
+        if def.count as u64 > file_len {
+            return Err(CloudError::format(
+                path,
+                format!(
+                    "PLY element {} claims {} entries but the file has only {file_len} bytes",
+                    printable(name),
+                    def.count
+                ),
+            ));
+        }
         if def.count > MAX_CLOUD_POINTS {
             return Err(CloudError::TooLarge {
                 context: format!("{}: PLY element {name}", path.display()),
@@ -266,18 +354,6 @@ pub fn read_ply(path: &Path) -> Result<PlyCloud, CloudError> {
                 limit: MAX_CLOUD_POINTS,
             });
         }
-    }
-    let file_len = std::fs::metadata(path)
-        .map_err(|e| CloudError::io(path, e))?
-        .len();
-    if (vdef.count as u64) > file_len {
-        return Err(CloudError::format(
-            path,
-            format!(
-                "PLY claims {} vertices but the file has only {file_len} bytes",
-                vdef.count
-            ),
-        ));
     }
     let f = std::fs::File::open(path).map_err(|e| CloudError::io(path, e))?;
     let ply = parser
@@ -413,6 +489,19 @@ mod tests {
         assert!(read_ply(&p).is_err());
         std::fs::write(&p, "not a ply").unwrap();
         assert!(read_ply(&p).is_err());
+        // A huge element with no properties (no payload bytes): refused before any allocation.
+        std::fs::write(&p, "ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nelement junk 300000000\nend_header\n\0\0\0\0\0\0\0\0\0\0\0\0").unwrap();
+        let e = read_ply(&p).unwrap_err().to_string();
+        assert!(e.contains("junk") && e.contains("no properties"), "{e}");
+        // x declared twice would shift every column after it.
+        std::fs::write(&p, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3 4\n").unwrap();
+        let e = read_ply(&p).unwrap_err().to_string();
+        assert!(e.contains("property x twice"), "{e}");
+        // Control characters from the file are escaped in the message.
+        std::fs::write(&p, "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nelement bad\u{1b}name 99999\nproperty float q\nend_header\n1 2 3\n").unwrap();
+        if let Err(e) = read_ply(&p) {
+            assert!(!e.to_string().contains('\u{1b}'), "{e}");
+        }
         assert!(matches!(
             read_ply(&dir.path().join("none.ply")),
             Err(CloudError::Io { .. })

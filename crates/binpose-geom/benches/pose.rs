@@ -69,6 +69,27 @@ fn bench(c: &mut Criterion) {
             .unwrap()
         })
     });
+    // Network-like segments (every endpoint 30 mm off): the consensus gates reject them and
+    // the rectangle fit (all its hypotheses) decides.
+    let mut jittered = clean.clone();
+    for (i, s) in jittered.segments.iter_mut().enumerate() {
+        let mut v = s.to_array();
+        for (k, x) in v.iter_mut().enumerate() {
+            *x += 30.0 * ((i * 6 + k) as f64 * 2.399).sin();
+        }
+        *s = binpose_geom::Segment3::from_array(v);
+    }
+    c.bench_function("robust/4 (30 mm off: rectangle fit)", |b| {
+        b.iter(|| {
+            robust_pose_with_dimensions(
+                black_box(&jittered.segments),
+                black_box(&jittered.scores),
+                &jittered.dims,
+                &cfg,
+            )
+            .unwrap()
+        })
+    });
     c.bench_function("robust/100", |b| {
         b.iter(|| {
             robust_pose_with_dimensions(

@@ -5,6 +5,7 @@
 use std::hint::black_box;
 
 use binpose_geom::refine::{refine_pose, RefineConfig};
+use binpose_geom::topsize::refine_pose_free_size;
 use binpose_geom::{BinDimensions, Pose};
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{Rotation3, Vector3};
@@ -93,6 +94,27 @@ fn bench(c: &mut Criterion) {
         assert!(out.improved && dt < 3.0, "{w}x{h}: {dt} mm");
         c.bench_function(&format!("refine_pose/{w}x{h}"), |b| {
             b.iter(|| refine_pose(black_box(&pts), &start, &bin, &cfg).unwrap())
+        });
+        // Height only: the top measured on the scan from a guess 40 mm short and 30 mm long.
+        let guess = BinDimensions::new(560.0, 430.0, 250.0).unwrap();
+        let free = refine_pose_free_size(&pts, w, &start, &guess, &cfg).unwrap();
+        let dt = (free.refinement.pose.translation_mm - gt.translation_mm).norm();
+        assert!(
+            dt < 3.0 && (free.top.length_mm - 600.0).abs() < 5.0,
+            "{w}x{h} free size: {dt} mm, {:?}",
+            free.top
+        );
+        c.bench_function(&format!("refine_pose_free_size/{w}x{h}"), |b| {
+            b.iter(|| refine_pose_free_size(black_box(&pts), w, &start, &guess, &cfg).unwrap())
+        });
+        // The weak-fit path's worst case: a start 25 cm off, on the floor beside the bin,
+        // where no hypothesis fits well and every offset round runs.
+        let lost = Pose::new(
+            gt.rotation,
+            gt.translation_mm + gt.rotation * Vector3::new(250.0, 0.0, -60.0),
+        );
+        c.bench_function(&format!("refine_pose_weak/{w}x{h}"), |b| {
+            b.iter(|| refine_pose(black_box(&pts), &lost, &bin, &cfg))
         });
     }
 }
