@@ -284,7 +284,8 @@ fn measure(
 /// `image_width` is the scan's width when `points` is a row-major structured cloud (0 if not),
 /// which lets a side cut by the image's frame keep the guess instead of shrinking to the frame.
 ///
-/// Errors as [`refine_pose`].
+/// The rounds skip the refinement's search of weak fits (`cfg.min_coverage` and
+/// `cfg.min_score` are ignored). Errors as [`refine_pose`].
 pub fn refine_pose_free_size(
     points: &[[f32; 3]],
     image_width: usize,
@@ -295,13 +296,15 @@ pub fn refine_pose_free_size(
     let height = guess.height_mm;
     let pts = measurement_points(points, image_width);
     let mut bin = *guess;
-    let mut r = refine_pose(points, initial, &bin, cfg)?;
-    // Later rounds start from a fitted pose: no search for weak fits there.
+    // No search for weak fits in any round: under a wrong top every fit is weak, and the
+    // search (hundreds of milliseconds) would chase the size error; the caller refines the
+    // measured bin with the search afterwards when it needs it.
     let quick = RefineConfig {
         min_coverage: 0.0,
         min_score: 0.0,
         ..cfg.clone()
     };
+    let mut r = refine_pose(points, initial, &bin, &quick)?;
     let mut measured = [false; 2];
     for _ in 0..ROUNDS {
         let half = [bin.length_mm / 2.0, bin.width_mm / 2.0];
