@@ -195,6 +195,17 @@ mod tests {
             prop_assert!((a - b).abs() < 1e-6 && (a - c).abs() < 1e-6, "{} {} {}", a, b, c);
             prop_assert!(a <= rotation_error_deg(&r_gt, &r_pred) + 1e-12);
             prop_assert!((0.0..=180.0).contains(&a));
+            // Against an independent computation: the twin is the ground truth turned 180
+            // degrees about its own z axis (a twin that returned its input would pass the
+            // lines above), and the symmetric error is the smaller angle to the two.
+            let half_turn = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), std::f64::consts::PI);
+            let twin = r_gt * half_turn.matrix();
+            prop_assert!((symmetric_twin(&r_gt) - twin).norm() < 1e-9);
+            let angle = |r: &Matrix3<f64>| {
+                let q = nalgebra::UnitQuaternion::from_matrix(&(r.transpose() * r_pred));
+                q.angle().to_degrees()
+            };
+            prop_assert!((a - angle(&r_gt).min(angle(&twin))).abs() < 1e-5, "{} vs {}", a, angle(&r_gt).min(angle(&twin)));
         }
 
         #[test]
