@@ -122,6 +122,24 @@ impl Default for RefineConfig {
     }
 }
 
+impl RefineConfig {
+    /// The same configuration without the search of weak fits (offsets of the start): a
+    /// refinement of the given start only.
+    pub fn without_search(&self) -> Self {
+        Self {
+            min_coverage: 0.0,
+            min_score: 0.0,
+            ..self.clone()
+        }
+    }
+
+    /// Whether `fit` is weak: its coverage below [`Self::min_coverage`] or its score below
+    /// [`Self::min_score`] (then [`refine_pose`] searches around the start).
+    pub fn is_weak(&self, fit: &FitQuality) -> bool {
+        fit.coverage < self.min_coverage || fit.score < self.min_score
+    }
+}
+
 /// How well a pose fits the points (see [`score_pose`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FitQuality {
@@ -197,7 +215,7 @@ impl Geometry {
     }
 
     /// Signed distance outside the outer rectangle (negative inside), in-plane (mm).
-    fn outside(&self, p: &Vector3<f64>) -> f64 {
+    pub(crate) fn outside(&self, p: &Vector3<f64>) -> f64 {
         (p.x.abs() - self.half_l).max(p.y.abs() - self.half_w)
     }
 }
@@ -1011,10 +1029,8 @@ pub fn refine_pose(
             Err(e) => coarse_err = Some(e),
         }
     }
-    let is_weak = |b: &Option<(usize, Pose, FitQuality)>| {
-        b.as_ref()
-            .is_none_or(|b| b.2.coverage < cfg.min_coverage || b.2.score < cfg.min_score)
-    };
+    let is_weak =
+        |b: &Option<(usize, Pose, FitQuality)>| b.as_ref().is_none_or(|b| cfg.is_weak(&b.2));
     // Weak fits: offsets around the start, then around the best pose so far. Each offset is
     // refined on the coarse points and scored there; only the best few of a round get the
     // fine steps (they cost most of a hypothesis on a full-resolution scan).

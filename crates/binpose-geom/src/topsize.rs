@@ -146,25 +146,17 @@ fn measurement_points(points: &[[f32; 3]], image_width: usize) -> Vec<Sample> {
     out
 }
 
-/// What one side's measurement found: `(offset, support)` of its outer edge, or why not.
-enum SideEdge {
-    Found(f64),
-    /// Cut by the image's frame or too few edge samples.
-    Unseen,
-}
-
-/// Outer-edge offset of one side (mm, outward positive) at `band`.
+/// Outer-edge offset of one side (mm, outward positive) at `band`; `None` when the side is
+/// cut by the image's frame or has too few edge samples.
 fn measure_side(
     top: &[(Vector3<f64>, bool)],
     geo: &Geometry,
     side: usize,
     band: f64,
     cfg: &RefineConfig,
-) -> SideEdge {
+) -> Option<f64> {
     let band_in = band + cfg.ring_inner_mm;
-    let Some(side_bins) = SideBins::new(geo, side, band, band_in, cfg) else {
-        return SideEdge::Unseen;
-    };
+    let side_bins = SideBins::new(geo, side, band, band_in, cfg)?;
     let nbins = side_bins.count;
     let mut bins: Vec<Vec<(f64, bool)>> = vec![Vec::new(); nbins];
     for (p, frame) in top {
@@ -210,15 +202,12 @@ fn measure_side(
     }
     // A side whose edge runs into the image's frame is cut: its true edge is not in view.
     if on_frame * 5 > samples.len() + on_frame {
-        return SideEdge::Unseen;
+        return None;
     }
     let c = (band * 0.5).max(cfg.plane_tolerance_mm);
-    match fit_side_line(&samples, c) {
-        Some((alpha, _, support)) if support >= (0.25 * nbins as f64).max(4.0) => {
-            SideEdge::Found(alpha)
-        }
-        _ => SideEdge::Unseen,
-    }
+    fit_side_line(&samples, c)
+        .filter(|&(_, _, support)| support >= (0.25 * nbins as f64).max(4.0))
+        .map(|(alpha, _, _)| alpha)
 }
 
 /// One measurement at the shrinking bands: the updated half sizes and pose, and which axes
@@ -229,7 +218,7 @@ fn measure(
     half: [f64; 2],
     height: f64,
     cfg: &RefineConfig,
-) -> Result<(Pose, [f64; 2], [bool; 2]), GeomError> {
+) -> (Pose, [f64; 2], [bool; 2]) {
     let mut pose = *pose;
     let mut half = half;
     let mut measured = [false; 2];
@@ -238,19 +227,19 @@ fn measure(
     // widens the measured top by its width).
     let tol = MEASURE_PLANE_FRACTION * cfg.plane_tolerance_mm;
     for band in MEASURE_BANDS_MM {
-        let geo = Geometry::new(&BinDimensions::new(2.0 * half[0], 2.0 * half[1], height)?)?;
-        // `Geometry` keeps length >= width; the measurement keeps the pose's axes.
+        // The pose's axes as they are (not reordered to length >= width).
         let geo = Geometry {
             half_l: half[0],
             half_w: half[1],
-            ..geo
+            top_z: height / 2.0,
+            height,
         };
         let to_bin = ToBin::new(&pose);
         let top: Vec<(Vector3<f64>, bool)> = pts
             .iter()
             .filter_map(|(p, frame)| {
                 let b = to_bin.apply(p);
-                let out = (b.x.abs() - half[0]).max(b.y.abs() - half[1]);
+                let out = geo.outside(&b);
                 ((b.z - geo.top_z).abs() <= tol
                     && out <= band
                     && out >= -(band + cfg.ring_inner_mm))
@@ -261,7 +250,7 @@ fn measure(
         let mut shift = Vector3::zeros();
         for axis in 0..2 {
             match (edge(2 * axis), edge(2 * axis + 1)) {
-                (SideEdge::Found(plus), SideEdge::Found(minus)) => {
+                (Some(plus), Some(minus)) => {
                     let h = half[axis] + 0.5 * (plus + minus);
                     if h.is_finite() && 2.0 * h >= MIN_TOP_SIDE_MM {
                         half[axis] = h;
@@ -276,7 +265,7 @@ fn measure(
         }
         pose = Pose::new(pose.rotation, pose.translation_mm + pose.rotation * shift);
     }
-    Ok((pose, half, measured))
+    (pose, half, measured)
 }
 
 /// Refines a pose and the bin's top size together (see the module docs): `guess` is the bin
@@ -299,16 +288,12 @@ pub fn refine_pose_free_size(
     // No search for weak fits in any round: under a wrong top every fit is weak, and the
     // search (hundreds of milliseconds) would chase the size error; the caller refines the
     // measured bin with the search afterwards when it needs it.
-    let quick = RefineConfig {
-        min_coverage: 0.0,
-        min_score: 0.0,
-        ..cfg.clone()
-    };
+    let quick = cfg.without_search();
     let mut r = refine_pose(points, initial, &bin, &quick)?;
     let mut measured = [false; 2];
     for _ in 0..ROUNDS {
         let half = [bin.length_mm / 2.0, bin.width_mm / 2.0];
-        let (pose, new_half, m) = measure(&pts, &r.pose, half, height, cfg)?;
+        let (pose, new_half, m) = measure(&pts, &r.pose, half, height, cfg);
         measured = m;
         let change = 2.0
             * (new_half[0] - half[0])

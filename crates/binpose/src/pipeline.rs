@@ -504,66 +504,32 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         );
     }
     let cfg = RefineConfig::default();
-    let weak = |r: &binpose_geom::refine::Refinement| {
-        r.fit.coverage < cfg.min_coverage || r.fit.score < cfg.min_score
-    };
     // With a top given: refine with it; a weak fit may mean the sizes are a tape measure's
     // (a few mm off), so then the top is also measured on the scan from the given one, and
     // the better fit wins. Without one: measured on the scan from the segments' guess.
-    let (given_fit, guess) = match size.top_mm {
+    let (r, top, top_source) = match size.top_mm {
         Some(t) => {
             let bin = BinDimensions::new(t[0], t[1], size.height_mm)?;
-            let r = refine_known_size(cloud, starts.clone(), &bin, &cfg);
-            match r {
-                Ok(r) if !weak(&r) => (Some(r), None),
-                Ok(r) => (Some(r), Some(bin)),
-                Err(_) => (None, Some(bin)),
+            match refine_known_size(cloud, starts.clone(), &bin, &cfg) {
+                Ok(g) if !cfg.is_weak(&g.fit) => (g, t, TopSource::Given),
+                given => {
+                    let first = given.as_ref().ok().map(|g| g.pose);
+                    match (given, refine_measured(cloud, &starts, first, &bin, &cfg)) {
+                        (Ok(g), Ok(m)) if m.0.fit.score <= g.fit.score => (g, t, TopSource::Given),
+                        (Ok(g), Err(_)) => (g, t, TopSource::Given),
+                        (_, Ok(m)) => m,
+                        (Err(_), Err(e)) => return Err(e),
+                    }
+                }
             }
         }
         None => {
             let Some(g) = top_guess(&robust, &paper, dets) else {
                 bail!("the bin's top size is unknown and the segments give no estimate of it");
             };
-            (None, Some(BinDimensions::new(g[0], g[1], size.height_mm)?))
+            let guess = BinDimensions::new(g[0], g[1], size.height_mm)?;
+            refine_measured(cloud, &starts, None, &guess, &cfg)?
         }
-    };
-    let measured = match guess {
-        Some(g) => {
-            let mut from = starts.clone();
-            if let Some(r) = &given_fit {
-                from.insert(0, r.pose);
-            }
-            match refine_free_size(cloud, &from, &g, &cfg) {
-                Ok(free) => {
-                    let bin = free.bin;
-                    let mut s2 = starts.clone();
-                    s2.insert(0, free.refinement.pose);
-                    refine_known_size(cloud, s2, &bin, &cfg).map(|r| {
-                        (
-                            r,
-                            [bin.length_mm, bin.width_mm],
-                            TopSource::Scan {
-                                measured: free.top.measured,
-                            },
-                        )
-                    })
-                }
-                Err(e) => Err(e),
-            }
-        }
-        None => Err(anyhow::anyhow!("not measured")),
-    };
-    let (r, top, top_source) = match (given_fit, measured, size.top_mm) {
-        (Some(g), Ok(m), Some(t)) => {
-            if m.0.fit.score > g.fit.score {
-                m
-            } else {
-                (g, t, TopSource::Given)
-            }
-        }
-        (Some(g), Err(_), Some(t)) => (g, t, TopSource::Given),
-        (_, Ok(m), _) => m,
-        (_, Err(e), _) => return Err(e),
     };
     // (A start measured on the scan is already fitted: not improving it is no news.)
     let note = (!r.improved && top_source == TopSource::Given).then(|| {
@@ -587,6 +553,31 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     })
 }
 
+/// The top measured on the scan from `guess` (from `first`, if given, and the starts), then
+/// the pose refined with the measured top: the refinement, the top and its source.
+fn refine_measured(
+    cloud: &StructuredCloud,
+    starts: &[Pose],
+    first: Option<Pose>,
+    guess: &BinDimensions,
+    cfg: &RefineConfig,
+) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
+    let from: Vec<Pose> = first.into_iter().chain(starts.iter().copied()).collect();
+    let free = refine_free_size(cloud, &from, guess, cfg)?;
+    let bin = free.bin;
+    let again: Vec<Pose> = std::iter::once(free.refinement.pose)
+        .chain(starts.iter().copied())
+        .collect();
+    let r = refine_known_size(cloud, again, &bin, cfg)?;
+    Ok((
+        r,
+        [bin.length_mm, bin.width_mm],
+        TopSource::Scan {
+            measured: free.top.measured,
+        },
+    ))
+}
+
 /// Height only: the pose and the top refined together from each start (no wide search; a
 /// score under a wrong top says little, so each start gets its own size estimate), the best
 /// final fit wins. No quarter turns: the measurement finds the long side wherever it lies.
@@ -596,14 +587,10 @@ fn refine_free_size(
     guess: &BinDimensions,
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
-    let quick = RefineConfig {
-        min_coverage: 0.0,
-        min_score: 0.0,
-        ..cfg.clone()
-    };
+    // (The free-size rounds never search around weak fits.)
     let runs: Vec<_> = starts
         .par_iter()
-        .map(|s| refine_pose_free_size(cloud.points(), cloud.width(), s, guess, &quick))
+        .map(|s| refine_pose_free_size(cloud.points(), cloud.width(), s, guess, cfg))
         .collect();
     let mut last_err = None;
     let mut best: Option<binpose_geom::topsize::FreeSizeRefinement> = None;
@@ -657,14 +644,8 @@ fn refine_known_size(
     // best of those is weak: the full refinement (with the wide search) of each start in turn,
     // the given ones first, until one fits well. Most scans stop after pass 1, which keeps the
     // solver at tens of milliseconds.
-    let quick = RefineConfig {
-        min_coverage: 0.0,
-        min_score: 0.0,
-        ..cfg.clone()
-    };
-    let is_weak = |r: &binpose_geom::refine::Refinement| {
-        r.fit.coverage < cfg.min_coverage || r.fit.score < cfg.min_score
-    };
+    let quick = cfg.without_search();
+    let is_weak = |r: &binpose_geom::refine::Refinement| cfg.is_weak(&r.fit);
     // The starts are independent: pass 1 refines them on the rayon pool (results in start
     // order, so the outcome does not depend on the thread count).
     let quick_runs: Vec<_> = starts
