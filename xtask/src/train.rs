@@ -96,6 +96,11 @@ pub struct TrainArgs {
     /// Override the epochs of each stage run, in order (e.g. `60,20,5`).
     #[arg(long, value_delimiter = ',')]
     pub epochs: Option<Vec<usize>>,
+    /// Override the peak learning rate of each stage run, in order (e.g. `1e-4`); the backbone's
+    /// rate keeps its ratio to the rest. For a continuation with `--init`, where the preset's
+    /// warm-up to its full rate would undo part of the trained state.
+    #[arg(long, value_delimiter = ',')]
+    pub lr: Option<Vec<f64>>,
     /// Override the samples per epoch.
     #[arg(long)]
     pub samples_per_epoch: Option<usize>,
@@ -347,6 +352,23 @@ fn config(args: &TrainArgs) -> Result<TrainConfig> {
         }
         for (s, &e) in cfg.stages.iter_mut().zip(epochs) {
             s.epochs = e;
+        }
+    }
+    if let Some(lrs) = &args.lr {
+        if lrs.len() != cfg.stages.len() {
+            bail!(
+                "--lr has {} values for {} stages",
+                lrs.len(),
+                cfg.stages.len()
+            );
+        }
+        for (s, &lr) in cfg.stages.iter_mut().zip(lrs) {
+            if !(lr.is_finite() && lr > 0.0 && lr < 1.0) {
+                bail!("--lr {lr}: a learning rate is a positive number below 1");
+            }
+            let ratio = s.lr_backbone / s.lr;
+            s.lr = lr;
+            s.lr_backbone = lr * ratio;
         }
     }
     if let Some(n) = args.samples_per_epoch {

@@ -6,6 +6,8 @@
 //!   normalise exactly as the reference's loader, the network, back to millimetres) and turns
 //!   the segments into a pose with the paper's procedure or the robust solver.
 //!
+//! * [`report`]: [`report::Prediction`], what `predict --json` writes.
+//!
 //! The `binpose` binary and `cargo xtask eval` are thin layers over this.
 
 pub mod evaluate;
@@ -14,3 +16,4 @@ pub mod model;
 pub mod pipeline;
 pub mod progress;
 pub mod render;
+pub mod report;

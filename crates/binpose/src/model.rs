@@ -83,10 +83,15 @@ impl ModelCard {
     pub fn read(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("reading model card {}", path.display()))?;
-        let card: ModelCard = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a binpose model card", path.display()))?;
+        Self::from_json(&text, path)
+    }
+
+    /// Parses and checks a card's JSON text (`name` names it in errors).
+    pub fn from_json(text: &str, name: &Path) -> Result<Self> {
+        let card: ModelCard = serde_json::from_str(text)
+            .with_context(|| format!("{}: not a binpose model card", name.display()))?;
         card.check()
-            .with_context(|| format!("{}", path.display()))?;
+            .with_context(|| format!("{}", name.display()))?;
         Ok(card)
     }
 
@@ -115,6 +120,14 @@ impl ModelCard {
         std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
     }
 }
+
+/// The shipped model's card, built into the library (see [`SHIPPED_WEIGHTS`]).
+pub const SHIPPED_CARD: &str = include_str!("../../../fixtures/models/letr3d-cpu/model.json");
+
+/// The shipped model's weights, built into the library: `Estimator::shipped` needs no file,
+/// so a program or Python wheel built from this crate carries its model.
+pub const SHIPPED_WEIGHTS: &[u8] =
+    include_bytes!("../../../fixtures/models/letr3d-cpu/model.safetensors");
 
 /// The model shipped with the repository (trained with `cargo xtask train` on synthetic data).
 pub fn default_model_dir() -> PathBuf {

@@ -53,6 +53,28 @@ pub struct BinSize {
     pub top_mm: Option<[f64; 2]>,
 }
 
+impl BinSize {
+    /// A checked bin size: the height a positive number of mm, the top (`[length, width]`,
+    /// either order; stored longer side first) two, and the bin within
+    /// [`binpose_geom::MIN_BIN_SIDE_MM`] - [`binpose_geom::MAX_BIN_SIDE_MM`] on every side (the
+    /// one plausibility check of sizes, before anything is computed or allocated from them).
+    pub fn new(height_mm: f64, top_mm: Option<[f64; 2]>) -> Result<Self> {
+        if !(height_mm.is_finite() && height_mm > 0.0) {
+            bail!("the bin height must be a positive number of mm, got {height_mm}");
+        }
+        let top_mm = match top_mm {
+            Some([l, w]) if l.is_finite() && w.is_finite() && l > 0.0 && w > 0.0 => {
+                Some([l.max(w), l.min(w)])
+            }
+            Some(v) => bail!("the bin top needs two positive numbers of mm, got {v:?}"),
+            None => None,
+        };
+        let [l, w] = top_mm.unwrap_or([height_mm, height_mm]);
+        binpose_geom::BinDimensions::new(l, w, height_mm)?;
+        Ok(Self { height_mm, top_mm })
+    }
+}
+
 /// The network's segments for one scan, in camera-frame millimetres, best score first.
 #[derive(Clone, Debug, Serialize)]
 pub struct Detections {
@@ -198,15 +220,52 @@ impl Estimator {
     pub fn load(model: &Path) -> Result<Self> {
         let paths = BundlePaths::resolve(model)?;
         let card = ModelCard::read(&paths.card)?;
+        let context = || {
+            format!(
+                "loading weights {} with the configuration of {}",
+                paths.weights.display(),
+                paths.card.display()
+            )
+        };
         let device = Device::Cpu;
-        let (detector, _report) = Detector::load(&card.config, card.stage, &paths.weights, &device)
-            .with_context(|| {
-                format!(
-                    "loading weights {} with the configuration of {}",
-                    paths.weights.display(),
-                    paths.card.display()
-                )
-            })?;
+        let tensors = linedet3d::checkpoint::read_checkpoint(&paths.weights, &device)
+            .with_context(context)?;
+        Self::from_parts(card, tensors, &paths.weights).with_context(context)
+    }
+
+    /// The model shipped with binpose, built into the library ([`crate::model::SHIPPED_CARD`],
+    /// [`crate::model::SHIPPED_WEIGHTS`]): no file is read.
+    pub fn shipped() -> Result<Self> {
+        let name = Path::new("<shipped model>");
+        let card = ModelCard::from_json(crate::model::SHIPPED_CARD, name)?;
+        let device = Device::Cpu;
+        let tensors = linedet3d::checkpoint::read_safetensors_bytes(
+            crate::model::SHIPPED_WEIGHTS,
+            name,
+            &device,
+        )?;
+        Self::from_parts(card, tensors, name)
+    }
+
+    /// Builds the network of `card` from its weights. Every tensor the network needs must be
+    /// there with its shape, and every tensor there must be used: weights with tensors left
+    /// over belong to another configuration (more layers, other heads), and running the card's
+    /// network on them would answer without a word of the mismatch.
+    fn from_parts(
+        card: ModelCard,
+        tensors: std::collections::HashMap<String, Tensor>,
+        name: &Path,
+    ) -> Result<Self> {
+        let device = Device::Cpu;
+        let (detector, report) =
+            Detector::from_tensors(&card.config, card.stage, tensors, name, &device)?;
+        if let Some(first) = report.unexpected.first() {
+            bail!(
+                "{}: {} tensor(s) are not used by the configuration of the model card (first: {first:?}); the weights and the card are from different models",
+                name.display(),
+                report.unexpected.len()
+            );
+        }
         let zoom = card.zoom_pass;
         Ok(Self {
             card,

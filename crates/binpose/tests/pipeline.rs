@@ -159,6 +159,56 @@ fn mismatched_bundle_names_the_problem() {
     assert!(err.contains("nothing"), "{err}");
 }
 
+/// Weights of a larger network (here: two encoder layers) under a card that asks for fewer
+/// would run with the extra layers dropped: `predict` refuses them, naming a left-over tensor.
+#[test]
+fn unused_tensors_are_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config();
+    cfg.enc_layers = 2;
+    write_bundle(dir.path(), &cfg);
+    let mut card = ModelCard::read(&dir.path().join("model.json")).unwrap();
+    card.config.enc_layers = 1;
+    card.write(&dir.path().join("model.json")).unwrap();
+    let err = match Estimator::load(dir.path()) {
+        Ok(_) => panic!("weights with unused tensors must not load"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("not used by the configuration"), "{err}");
+    assert!(err.contains("encoder.layers.1"), "{err}");
+}
+
+/// Weights stored as integers are refused before a network is built from them.
+#[test]
+fn integer_weights_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    write_bundle(dir.path(), &tiny_config());
+    let path = dir.path().join("model.safetensors");
+    let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let relabelled: std::collections::HashMap<String, candle_core::Tensor> = tensors
+        .into_iter()
+        .map(|(k, v)| (k, v.to_dtype(DType::I64).unwrap()))
+        .collect();
+    candle_core::safetensors::save(&relabelled, &path).unwrap();
+    let err = match Estimator::load(dir.path()) {
+        Ok(_) => panic!("integer weights must not load"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("weights must be floating point"), "{err}");
+}
+
+/// The model built into the library is the repository's bundle, byte for byte in effect.
+#[test]
+fn shipped_model_equals_the_repository_bundle() {
+    let cloud = plane_cloud();
+    let mut a = Estimator::shipped().unwrap();
+    let mut b = Estimator::load(&binpose::model::default_model_dir()).unwrap();
+    assert_eq!(
+        a.detect(&cloud).unwrap().segments_mm,
+        b.detect(&cloud).unwrap().segments_mm
+    );
+}
+
 /// The zoom pass's crop: the pixels whose points lie near the segments, grown by the margin;
 /// nothing when no point is near or the crop would be the whole frame.
 #[test]

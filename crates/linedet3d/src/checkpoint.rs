@@ -82,15 +82,41 @@ pub fn read_checkpoint(path: &Path, device: &Device) -> Result<HashMap<String, T
             .collect(),
         CheckpointFormat::PthZip => read_pth(path, device)?,
     };
+    float_tensors(raw, path)
+}
+
+/// [`read_checkpoint`] of safetensors bytes already in memory (`name` names them in errors),
+/// e.g. weights built into a program.
+pub fn read_safetensors_bytes(
+    bytes: &[u8],
+    name: &Path,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    let raw = candle_core::safetensors::load_buffer(bytes, device)
+        .map_err(|e| ckpt_err(name, format!("reading safetensors: {e}")))?;
+    float_tensors(raw.into_iter().collect(), name)
+}
+
+/// The checkpoint's weights as f32, without batch norms' step counters. Weights stored as
+/// integers or booleans are refused: a network's weights are floating point, and integer
+/// bits read as numbers give a network that runs and answers nonsense.
+fn float_tensors(raw: Vec<(String, Tensor)>, path: &Path) -> Result<HashMap<String, Tensor>> {
     let mut out = HashMap::with_capacity(raw.len());
     for (name, t) in raw {
         if name.ends_with("num_batches_tracked") {
             continue;
         }
-        let t = if t.dtype() == DType::F32 {
-            t
-        } else {
-            t.to_dtype(DType::F32)?
+        let t = match t.dtype() {
+            DType::F32 => t,
+            DType::F16 | DType::BF16 | DType::F64 => t.to_dtype(DType::F32)?,
+            other => {
+                return Err(ckpt_err(
+                    path,
+                    format!(
+                        "tensor {name:?} is stored as {other:?}; weights must be floating point (F32, F16, BF16 or F64)"
+                    ),
+                ))
+            }
         };
         out.insert(name, t);
     }

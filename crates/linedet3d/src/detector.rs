@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
 use crate::backbone::BackboneNorm;
-use crate::checkpoint::{strict_var_builder, LoadReport};
+use crate::checkpoint::LoadReport;
 use crate::config::LetrConfig;
 use crate::error::{LinedetError, Result};
 use crate::letr::{backbone_config, ImageMask, Letr, LetrOutput};
@@ -47,7 +47,22 @@ impl Detector {
         device: &Device,
     ) -> Result<(Self, LoadReport)> {
         cfg.validate(stage)?;
-        let strict = strict_var_builder(weights, device)?;
+        let tensors = crate::checkpoint::read_checkpoint(weights, device)?;
+        Self::from_tensors(cfg, stage, tensors, weights, device)
+    }
+
+    /// [`Detector::load`] from tensors already read (e.g. with
+    /// [`crate::checkpoint::read_safetensors_bytes`]); `name` names them in errors.
+    pub fn from_tensors(
+        cfg: &LetrConfig,
+        stage: u8,
+        tensors: std::collections::HashMap<String, candle_core::Tensor>,
+        name: &Path,
+        device: &Device,
+    ) -> Result<(Self, LoadReport)> {
+        cfg.validate(stage)?;
+        let tensors = crate::checkpoint::rename_legacy_keys(tensors);
+        let strict = crate::checkpoint::strict_from_tensors(tensors, name, device);
         let model = Self::new(cfg, stage, &DropoutRng::default(), strict.vb.clone())?;
         let report = strict.finish()?;
         model.prepare_inference()?;

@@ -5,14 +5,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use bin_cloud::BinCatalog;
 use binpose::model::default_model_dir;
-use binpose::pipeline::{
-    solve_with_fallback, BinSize, Detections, Estimate, Estimator, SolverKind, TopSource,
-};
+use binpose::pipeline::{solve_with_fallback, BinSize, Estimator, SolverKind, TopSource};
 use binpose::progress::{self, say};
 use binpose::render::{bin_box_edges_mm, draw_scan, write_scene_ply, Overlay};
-use binpose_geom::refine::FitQuality;
+use binpose::report::Prediction;
 use binpose_viz::Rgb;
-use serde::Serialize;
 
 use bin_cloud::output::Outputs;
 
@@ -60,38 +57,6 @@ pub struct PredictArgs {
     pub passes: Option<u8>,
 }
 
-#[derive(Serialize)]
-struct SegmentOut {
-    p1_mm: [f64; 3],
-    p2_mm: [f64; 3],
-    score: f64,
-}
-
-#[derive(Serialize)]
-struct PredictionOut {
-    scan: String,
-    /// Bin -> camera, 4x4 row-major, mm.
-    transform: [[f64; 4]; 4],
-    translation_mm: [f64; 3],
-    quaternion_wxyz: [f64; 4],
-    segments: Vec<SegmentOut>,
-    /// The solver that gave the pose (another than asked for when that one failed: see
-    /// `note`).
-    solver: &'static str,
-    residual_mm: f64,
-    /// Whether the rim's fit to the scan passes the reliability thresholds.
-    reliable: bool,
-    /// The rim's fit to the scan (absent when the top size is unknown).
-    fit: Option<FitQuality>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    note: Option<String>,
-    bin_height_mm: f64,
-    /// `[length, width]` of the top the pose used (mm), when known.
-    top_mm: Option<[f64; 2]>,
-    /// Where `top_mm` came from: `given`, `scan` (measured, per axis), `segments`, `unknown`.
-    top_source: TopSource,
-}
-
 fn bin_size(args: &PredictArgs) -> Result<BinSize> {
     if let Some(id) = args.bin_model_id {
         let catalog = match &args.catalog {
@@ -117,23 +82,12 @@ fn bin_size(args: &PredictArgs) -> Result<BinSize> {
     let Some(h) = args.bin_height else {
         bail!("the bin's height is needed: pass --bin-height MM or --bin-model-id N");
     };
-    if !(h.is_finite() && h > 0.0) {
-        bail!("--bin-height must be a positive number of mm, got {h}");
-    }
-    let top_mm = match args.bin_top.as_deref() {
-        Some([l, w]) if l.is_finite() && w.is_finite() && *l > 0.0 && *w > 0.0 => {
-            Some([l.max(*w), l.min(*w)])
-        }
-        Some(v) => bail!("--bin-top needs two positive numbers of mm, got {v:?}"),
+    let top = match args.bin_top.as_deref() {
+        Some(&[l, w]) => Some([l, w]),
+        Some(v) => bail!("--bin-top needs two numbers of mm, got {v:?}"),
         None => None,
     };
-    // The one plausibility check of bin sizes (10 mm - 5 m), before anything is computed.
-    let [l, w] = top_mm.unwrap_or([h, h]);
-    binpose_geom::BinDimensions::new(l, w, h)?;
-    Ok(BinSize {
-        height_mm: h,
-        top_mm,
-    })
+    BinSize::new(h, top).context("--bin-height / --bin-top")
 }
 
 fn scans_in(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -262,7 +216,7 @@ fn predict_one(
     size: &BinSize,
     args: &PredictArgs,
     batch_stem: Option<&str>,
-) -> Result<PredictionOut> {
+) -> Result<Prediction> {
     let loaded = read_scan(scan)?;
     let cloud = loaded.cloud;
     let dets = est
@@ -270,7 +224,7 @@ fn predict_one(
         .with_context(|| format!("{}", scan.display()))?;
     let estimate = solve_with_fallback(&dets, size, args.solver, &cloud)
         .with_context(|| format!("{}: pose", scan.display()))?;
-    let out = prediction(scan, &dets, &estimate, size);
+    let out = Prediction::new(Some(scan), &dets, &estimate, size);
     // Every output of the scan is staged, and all are moved into place together at the end:
     // a failure leaves every existing output as it was.
     let mut outputs = Outputs::new();
@@ -315,36 +269,10 @@ fn predict_one(
     Ok(out)
 }
 
-fn prediction(scan: &Path, dets: &Detections, e: &Estimate, size: &BinSize) -> PredictionOut {
-    let t = e.pose.translation_mm;
-    PredictionOut {
-        scan: scan.display().to_string(),
-        transform: e.pose.to_matrix4_row_major(),
-        translation_mm: [t.x, t.y, t.z],
-        quaternion_wxyz: e.pose.quaternion_wxyz(),
-        segments: dets
-            .segments_mm
-            .iter()
-            .zip(&dets.scores)
-            .map(|(s, &score)| SegmentOut {
-                p1_mm: [s[0], s[1], s[2]],
-                p2_mm: [s[3], s[4], s[5]],
-                score,
-            })
-            .collect(),
-        solver: e.solver.name(),
-        residual_mm: e.residual_mm,
-        reliable: e.reliable,
-        fit: e.fit,
-        note: e.note.clone(),
-        bin_height_mm: size.height_mm,
-        top_mm: e.top_mm,
-        top_source: e.top_source,
+fn print_prediction(p: &Prediction) -> Result<()> {
+    if let Some(scan) = &p.scan {
+        out!("scan {scan}")?;
     }
-}
-
-fn print_prediction(p: &PredictionOut) -> Result<()> {
-    out!("scan {}", p.scan)?;
     out!("bin -> camera (mm):")?;
     for row in &p.transform {
         out!(
