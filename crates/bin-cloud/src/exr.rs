@@ -159,14 +159,16 @@ fn layout_of(header: &::exr::meta::header::Header) -> Option<ChannelLayout> {
 
 /// Reads a structured cloud from an OpenEXR file (see the module doc for the channel mapping).
 ///
-/// The header is read and checked first (one usable layer, size within
-/// [`crate::MAX_CLOUD_POINTS`]) so that a corrupt header never drives an allocation.
+/// What the file claims is checked before it drives any allocation or is trusted: the header
+/// is read on its own from the file (one usable layer, every layer's size within
+/// [`crate::MAX_CLOUD_POINTS`]); the file may be at most [`MAX_EXR_EXPANSION`] times the
+/// uncompressed size of those layers; and its chunk table must give every block of rows (or
+/// tile) exactly once ([`check_chunks`]). Only then are the pixels decoded.
 pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
-    // One read of the whole file; header and pixels are decoded from memory (no second open,
-    // no buffered re-reads).
-    let bytes = std::fs::read(path).map_err(|e| CloudError::io(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| CloudError::io(path, e))?;
+    let file_len = file.metadata().map_err(|e| CloudError::io(path, e))?.len();
     let meta = match catch_unwind(|| {
-        MetaData::read_from_buffered(std::io::Cursor::new(bytes.as_slice()), false)
+        MetaData::read_from_buffered(std::io::BufReader::new(&file), false)
     }) {
         Ok(Ok(meta)) => meta,
         Ok(Err(::exr::error::Error::Io(e))) => return Err(CloudError::io(path, e)),
@@ -188,6 +190,43 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
     let layout = layout_of(header).unwrap_or_default();
     let (width, height) = (header.layer_size.x(), header.layer_size.y());
     let n = check_grid_size(width, height, &path.display().to_string())?;
+    // Every layer is decoded: each is sized before any is, and together they bound the file.
+    let mut pixel_bytes: u64 = 0;
+    for (i, h) in meta.headers.iter().enumerate() {
+        let points = check_grid_size(
+            h.layer_size.x(),
+            h.layer_size.y(),
+            &format!("{} layer {i}", path.display()),
+        )?;
+        let per_point: u64 = h
+            .channels
+            .list
+            .iter()
+            .map(|c| c.sample_type.bytes_per_sample() as u64)
+            .sum();
+        pixel_bytes = pixel_bytes.saturating_add(per_point.saturating_mul(points as u64));
+    }
+    if pixel_bytes > MAX_EXR_PIXEL_BYTES {
+        return Err(CloudError::format(
+            path,
+            format!(
+                "the layers hold {pixel_bytes} bytes of samples, more than the {MAX_EXR_PIXEL_BYTES} a scan may have"
+            ),
+        ));
+    }
+    let chunks: u64 = meta.headers.iter().map(|h| h.chunk_count as u64).sum();
+    let max_len = pixel_bytes
+        .saturating_mul(MAX_EXR_EXPANSION)
+        .saturating_add(chunks.saturating_mul(64))
+        .saturating_add(1 << 20);
+    if file_len > max_len {
+        return Err(CloudError::format(
+            path,
+            format!(
+                "the file has {file_len} bytes, more than an EXR of its header's size can (at most {max_len}); it is corrupt or not what its header says"
+            ),
+        ));
+    }
     for ch in header.channels.list.iter() {
         if ch.sampling != Vec2(1, 1) {
             return Err(CloudError::format(
@@ -205,6 +244,16 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
             ));
         }
     }
+    let mut bytes = Vec::new();
+    {
+        use std::io::{Read, Seek};
+        let mut f = &file;
+        f.rewind().map_err(|e| CloudError::io(path, e))?;
+        f.take(max_len)
+            .read_to_end(&mut bytes)
+            .map_err(|e| CloudError::io(path, e))?;
+    }
+    check_chunks(&bytes).map_err(|m| CloudError::format(path, m))?;
 
     let image = match catch_unwind(AssertUnwindSafe(|| {
         read()
@@ -272,6 +321,85 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
         channels: layout,
         sample,
     })
+}
+
+/// A file may be at most this many times the uncompressed size of its layers' samples (plus
+/// the chunk tables and 1 MiB): compression that is not worth it is stored raw, so a larger
+/// file holds something other than what its header describes (e.g. a sparse multi-GB file
+/// behind a small header), and is refused before it is read.
+pub const MAX_EXR_EXPANSION: u64 = 2;
+
+/// Most bytes of samples all layers of a scan together may hold: four float32 channels at
+/// [`crate::MAX_CLOUD_POINTS`].
+pub const MAX_EXR_PIXEL_BYTES: u64 = 16 * crate::cloud::MAX_CLOUD_POINTS as u64;
+
+/// Checks an EXR's chunk table against its headers: no two table entries at the same offset,
+/// no two chunks claiming the same block of rows (or tile) of a layer, every block's first
+/// row inside the layer and on a block boundary, and as many chunks as the headers need. A
+/// corrupt table otherwise decodes into an image with rows silently missing (left as zeros).
+pub fn check_chunks(bytes: &[u8]) -> Result<(), String> {
+    use ::exr::block::chunk::CompressedBlock;
+    let reader = match catch_unwind(|| ::exr::block::read(std::io::Cursor::new(bytes), false)) {
+        Ok(Ok(r)) => r,
+        Ok(Err(e)) => return Err(format!("not a readable EXR: {e}")),
+        Err(_) => return Err("EXR decoder failed on this file".into()),
+    };
+    let headers = reader.meta_data().headers.clone();
+    // The chunks as the decoder finds them: through the offset table (pedantic: offsets
+    // inside the file and no two alike).
+    let chunks = match catch_unwind(AssertUnwindSafe(|| {
+        reader.filter_chunks(true, |_, _, _| true)
+    })) {
+        Ok(Ok(c)) => c,
+        Ok(Err(e)) => return Err(format!("EXR chunk table: {e}")),
+        Err(_) => return Err("EXR decoder failed on this file's chunk table".into()),
+    };
+    let expected: usize = headers.iter().map(|h| h.chunk_count).sum();
+    let mut seen = std::collections::HashSet::with_capacity(expected);
+    for chunk in chunks {
+        let chunk = chunk.map_err(|e| format!("EXR chunk: {e}"))?;
+        let layer = chunk.layer_index;
+        let header = headers
+            .get(layer)
+            .ok_or_else(|| format!("an EXR chunk names layer {layer}, which the file lacks"))?;
+        let key = match &chunk.compressed_block {
+            CompressedBlock::ScanLine(b) => {
+                let lines = header.compression.scan_lines_per_block() as i64;
+                let row =
+                    i64::from(b.y_coordinate) - i64::from(header.own_attributes.layer_position.y());
+                if row < 0 || row >= header.layer_size.y() as i64 || row % lines != 0 {
+                    return Err(format!(
+                        "an EXR chunk of layer {layer} starts at row {row}, not a block of the layer's {} rows",
+                        header.layer_size.y()
+                    ));
+                }
+                (layer, row as usize, 0, 0, 0)
+            }
+            CompressedBlock::Tile(t) => {
+                let c = &t.coordinates;
+                (
+                    layer,
+                    c.tile_index.x(),
+                    c.tile_index.y(),
+                    c.level_index.x(),
+                    c.level_index.y() + 1,
+                )
+            }
+            _ => return Err("the EXR holds deep data, which a scan cannot be".into()),
+        };
+        if !seen.insert(key) {
+            return Err(format!(
+                "two EXR chunks hold the same block of layer {layer} (the chunk table is corrupt; rows would be lost)"
+            ));
+        }
+    }
+    if seen.len() != expected {
+        return Err(format!(
+            "the EXR has {} of the {expected} chunks its header needs",
+            seen.len()
+        ));
+    }
+    Ok(())
 }
 
 /// Writes a cloud as a single-layer, scan-line OpenEXR file.

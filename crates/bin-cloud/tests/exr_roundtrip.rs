@@ -199,3 +199,85 @@ fn lossy_compressions_round_trip_within_their_precision() {
         }
     }
 }
+
+/// A 24-row file of one chunk per row (no compression), and where its offset table is.
+fn one_row_chunks(dir: &std::path::Path) -> (std::path::PathBuf, Vec<u8>, usize, usize) {
+    let path = dir.join("rows.exr");
+    let opts = ExrWriteOptions {
+        compression: ExrCompression::None,
+        ..Default::default()
+    };
+    write_exr(&path, &sample_cloud(16, 24), &opts).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let count = 24;
+    // The table is followed by the first chunk: its first entry points right behind it.
+    let table = (0..bytes.len() - 8)
+        .find(|&p| {
+            u64::from_le_bytes(bytes[p..p + 8].try_into().unwrap()) as usize == p + 8 * count
+        })
+        .unwrap();
+    (path, bytes, table, count)
+}
+
+fn offset(bytes: &[u8], table: usize, i: usize) -> usize {
+    u64::from_le_bytes(bytes[table + 8 * i..table + 8 * i + 8].try_into().unwrap()) as usize
+}
+
+fn format_error(path: &std::path::Path) -> String {
+    match read_exr(path) {
+        Err(e @ CloudError::Format { .. }) => e.to_string(),
+        Err(e) => panic!("expected a format error, got {e}"),
+        Ok(_) => panic!("a corrupt chunk table must not read"),
+    }
+}
+
+/// A chunk table pointing every entry at the first chunk decodes (without the check) into an
+/// image whose rows 1..24 are zeros; it is refused.
+#[test]
+fn chunk_table_pointing_at_one_chunk_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, mut bytes, table, count) = one_row_chunks(dir.path());
+    assert!(read_exr(&path).is_ok());
+    let first = offset(&bytes, table, 0) as u64;
+    for i in 1..count {
+        bytes[table + 8 * i..table + 8 * i + 8].copy_from_slice(&first.to_le_bytes());
+    }
+    std::fs::write(&path, &bytes).unwrap();
+    let msg = format_error(&path);
+    assert!(msg.contains("chunk"), "{msg}");
+}
+
+/// Chunks that all claim row 0 (the table itself intact) are refused.
+#[test]
+fn chunks_claiming_the_same_rows_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, mut bytes, table, count) = one_row_chunks(dir.path());
+    for i in 0..count {
+        let at = offset(&bytes, table, i);
+        bytes[at..at + 4].copy_from_slice(&0i32.to_le_bytes());
+    }
+    std::fs::write(&path, &bytes).unwrap();
+    let msg = format_error(&path);
+    assert!(msg.contains("same block"), "{msg}");
+
+    // A chunk off the layer's rows.
+    let (path, mut bytes, table, _) = one_row_chunks(dir.path());
+    let at = offset(&bytes, table, 5);
+    bytes[at..at + 4].copy_from_slice(&1000i32.to_le_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    let msg = format_error(&path);
+    assert!(msg.contains("row 1000"), "{msg}");
+}
+
+/// A small header in front of a large (sparse) file is refused from the header and the file's
+/// length, before the file is read.
+#[test]
+fn file_far_larger_than_its_header_says_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _, _, _) = one_row_chunks(dir.path());
+    let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+    f.set_len(3 << 30).unwrap();
+    drop(f);
+    let msg = format_error(&path);
+    assert!(msg.contains("more than an EXR of its header's size"), "{msg}");
+}
