@@ -95,15 +95,23 @@ impl CloudError {
 const MAX_MESSAGE_CHARS: usize = 300;
 
 /// A message that may quote a file's bytes, made safe for a terminal and one line long:
-/// control characters (newlines, carriage returns, escapes) are shown escaped, and the text is
-/// cut at [`MAX_MESSAGE_CHARS`].
+/// control characters (newlines, carriage returns, escapes) are shown escaped (see
+/// [`printable`]), and the text is cut at [`MAX_MESSAGE_CHARS`].
 pub fn one_line(message: &str) -> String {
-    let mut out = String::new();
-    for (n, c) in message.trim_end().chars().enumerate() {
-        if n >= MAX_MESSAGE_CHARS {
-            out.push_str("...");
-            break;
-        }
+    let trimmed = message.trim_end();
+    let mut cut: String = trimmed.chars().take(MAX_MESSAGE_CHARS).collect();
+    if cut.len() < trimmed.len() {
+        cut.push_str("...");
+    }
+    printable(&cut)
+}
+
+/// `message` with every control character shown escaped (`\r`, `\u{1b}`, ...), nothing cut:
+/// what a program prints of a message that may hold a file's bytes, so a hostile file cannot
+/// move the cursor, clear the screen or forge further lines.
+pub fn printable(message: &str) -> String {
+    let mut out = String::with_capacity(message.len());
+    for c in message.chars() {
         if c.is_control() {
             out.extend(c.escape_default());
         } else {

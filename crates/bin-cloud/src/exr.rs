@@ -130,7 +130,8 @@ fn channel_names(meta: &MetaData) -> Vec<String> {
             .map(|n| format!("{n}."))
             .unwrap_or_default();
         for ch in header.channels.list.iter() {
-            names.push(format!("{prefix}{}", ch.name));
+            // names come from the file: shown escaped, cut to a sane length
+            names.push(crate::error::one_line(&format!("{prefix}{}", ch.name)));
         }
     }
     names
@@ -233,14 +234,17 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
                 path,
                 format!(
                     "channel {} is subsampled, which a point cloud cannot be",
-                    ch.name
+                    crate::error::one_line(&ch.name.to_string())
                 ),
             ));
         }
         if ch.sample_type == ::exr::meta::attribute::SampleType::U32 {
             return Err(CloudError::format(
                 path,
-                format!("channel {} holds u32 samples; expected f32 or f16", ch.name),
+                format!(
+                    "channel {} holds u32 samples; expected f32 or f16",
+                    crate::error::one_line(&ch.name.to_string())
+                ),
             ));
         }
     }

@@ -32,6 +32,14 @@ pub struct Normalization {
     pub centre_scale_mm: Option<f64>,
 }
 
+/// Largest normalisation mean (absolute), std or centring scale accepted, mm (100 m: beyond
+/// any 3D camera's range; a larger value in a model card is corruption, and would put the
+/// network's segments kilometres away).
+pub const MAX_NORMALIZATION_MM: f64 = 100_000.0;
+/// Smallest normalisation std or centring scale accepted, mm (smaller would blow the inputs up
+/// to infinities).
+pub const MIN_NORMALIZATION_STD_MM: f64 = 1e-3;
+
 /// The reference's constants (`bin_catalog.json`, `reference_normalisation`): per-channel mean
 /// and std in mm the reference normalises inputs and targets with.
 pub const REFERENCE_MEAN_MM: [f64; 3] = [-7.317206859588623, -7.509462833404541, 621.6871337890625];
@@ -65,11 +73,14 @@ impl Normalization {
 
     /// Checks that every constant is finite and every std positive.
     pub fn new(mean_mm: [f64; 3], std_mm: [f64; 3]) -> Result<Self, CloudError> {
-        if mean_mm.iter().any(|m| !m.is_finite())
-            || std_mm.iter().any(|s| !(s.is_finite() && *s > 0.0))
+        let std_range = MIN_NORMALIZATION_STD_MM..=MAX_NORMALIZATION_MM;
+        if mean_mm
+            .iter()
+            .any(|m| !(-MAX_NORMALIZATION_MM..=MAX_NORMALIZATION_MM).contains(m))
+            || std_mm.iter().any(|s| !std_range.contains(s))
         {
             return Err(CloudError::InvalidArgument(format!(
-                "normalisation needs finite means and positive stds, got {mean_mm:?} / {std_mm:?}"
+                "normalisation needs means within {MAX_NORMALIZATION_MM} mm and stds in [{MIN_NORMALIZATION_STD_MM}, {MAX_NORMALIZATION_MM}] mm, got {mean_mm:?} / {std_mm:?}"
             )));
         }
         Ok(Self {
@@ -82,9 +93,9 @@ impl Normalization {
     /// The same statistics with per-scan centring at `scale_mm` (`None`: global constants).
     pub fn with_centring(self, scale_mm: Option<f64>) -> Result<Self, CloudError> {
         if let Some(s) = scale_mm {
-            if !(s.is_finite() && s > 0.0) {
+            if !(MIN_NORMALIZATION_STD_MM..=MAX_NORMALIZATION_MM).contains(&s) {
                 return Err(CloudError::InvalidArgument(format!(
-                    "the centring scale must be a positive number of mm, got {s}"
+                    "the centring scale must be in [{MIN_NORMALIZATION_STD_MM}, {MAX_NORMALIZATION_MM}] mm, got {s}"
                 )));
             }
         }

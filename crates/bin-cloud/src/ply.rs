@@ -234,7 +234,8 @@ fn get_index(e: &DefaultElement, key: &str) -> Option<u32> {
     }
 }
 
-/// At most this many bytes of a PLY header are read for the duplicate-property check.
+/// At most this many bytes of a PLY header are read (the longest header a scan needs is a few
+/// hundred bytes).
 const MAX_HEADER_BYTES: usize = 64 * 1024;
 
 /// A name from a file, for messages: control characters escaped, at most 64 characters.
@@ -301,10 +302,15 @@ fn check_header_text(path: &Path) -> Result<(), CloudError> {
 /// be empty, and no element may declare a property twice.
 pub fn read_ply(path: &Path) -> Result<PlyCloud, CloudError> {
     let parser = Parser::<DefaultElement>::new();
+    // The header's text first, from a bounded read: a header that never ends (a line with no
+    // newline in a multi-GB file) is refused after MAX_HEADER_BYTES, not read whole.
+    check_header_text(path)?;
     let header = {
-        let mut f = std::fs::File::open(path).map_err(|e| CloudError::io(path, e))?;
+        use std::io::Read;
+        let f = std::fs::File::open(path).map_err(|e| CloudError::io(path, e))?;
+        let mut bounded = BufReader::new(f.take(MAX_HEADER_BYTES as u64));
         parser
-            .read_ply_header(&mut f)
+            .read_ply_header(&mut bounded)
             .map_err(|e| CloudError::format(path, format!("PLY header: {e}")))?
     };
     let vdef = header
@@ -319,7 +325,6 @@ pub fn read_ply(path: &Path) -> Result<PlyCloud, CloudError> {
             ));
         }
     }
-    check_header_text(path)?;
     let file_len = std::fs::metadata(path)
         .map_err(|e| CloudError::io(path, e))?
         .len();
@@ -407,8 +412,36 @@ pub fn read_ply(path: &Path) -> Result<PlyCloud, CloudError> {
             (it.next() == Some(key)).then(|| it.next()?.parse::<usize>().ok())?
         })
     };
+    // A grid, when the header records one, must hold exactly the file's vertices (less the
+    // segment endpoints binpose appends): a grid that disagrees would crop the cloud or read an
+    // organised scan as unorganised, and either without a word is wrong.
+    let declared = |key: &str| {
+        header
+            .obj_infos
+            .iter()
+            .any(|s| s.split_whitespace().next() == Some(key))
+    };
     let grid = match (info("num_cols"), info("num_rows")) {
-        (Some(w), Some(h)) if w.checked_mul(h).is_some_and(|n| n <= points.len()) => Some((w, h)),
+        (Some(w), Some(h)) => {
+            let extra = info("segment_vertices").unwrap_or(0);
+            let need = w.checked_mul(h).and_then(|n| n.checked_add(extra));
+            if need != Some(points.len()) {
+                return Err(CloudError::format(
+                    path,
+                    format!(
+                        "PLY grid {w} x {h} (+ {extra} segment vertices) does not match its {} vertices",
+                        points.len()
+                    ),
+                ));
+            }
+            Some((w, h))
+        }
+        _ if declared("num_cols") || declared("num_rows") => {
+            return Err(CloudError::format(
+                path,
+                "PLY obj_info num_cols / num_rows: both are needed, as whole numbers",
+            ))
+        }
         _ => None,
     };
     Ok(PlyCloud {

@@ -279,5 +279,8 @@ fn file_far_larger_than_its_header_says_is_refused() {
     f.set_len(3 << 30).unwrap();
     drop(f);
     let msg = format_error(&path);
-    assert!(msg.contains("more than an EXR of its header's size"), "{msg}");
+    assert!(
+        msg.contains("more than an EXR of its header's size"),
+        "{msg}"
+    );
 }

@@ -29,6 +29,16 @@ pub enum GeomError {
         /// Which input holds it, e.g. "segment 3" or "score 0".
         what: String,
     },
+    /// A segment endpoint farther from the camera than [`crate::MAX_RANGE_MM`].
+    #[error("{what} is {distance_mm:.3e} mm from the camera, beyond the {max_mm} mm any 3D camera measures (check the units: millimetres)")]
+    OutOfRange {
+        /// Which input, e.g. "segment 3".
+        what: String,
+        /// Its distance from the camera, mm.
+        distance_mm: f64,
+        /// [`crate::MAX_RANGE_MM`].
+        max_mm: f64,
+    },
     /// A selected segment whose endpoints coincide (its direction is undefined).
     #[error("segment {index} has zero length ({length_mm} mm)")]
     ZeroLengthSegment {

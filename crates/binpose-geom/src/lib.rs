@@ -25,6 +25,11 @@ pub mod robust;
 pub mod topsize;
 
 pub use error::GeomError;
+
+/// Farthest a segment endpoint (a measured point) may be from the camera, mm: 100 m, far beyond
+/// the working range of any structured-light or time-of-flight camera. Inputs beyond it are
+/// corrupt data or the wrong units, and a pose from them would be made up.
+pub const MAX_RANGE_MM: f64 = 100_000.0;
 pub use paper::{
     merge_closest, plane_normal_svd, pose_from_segments, reference_length_mm, top_k_by_score,
     COLLINEAR_RATIO, MERGED_POINTS, MIN_SEGMENT_LENGTH_MM, PAPER_SEGMENTS, PARALLEL_RATIO,

@@ -209,6 +209,14 @@ pub(crate) fn validate_inputs(
                 what: format!("segment {i}"),
             });
         }
+        let far = s.p1.coords.norm().max(s.p2.coords.norm());
+        if far > crate::MAX_RANGE_MM {
+            return Err(GeomError::OutOfRange {
+                what: format!("segment {i}"),
+                distance_mm: far,
+                max_mm: crate::MAX_RANGE_MM,
+            });
+        }
         if !c.is_finite() {
             return Err(GeomError::NonFinite {
                 what: format!("score {i}"),

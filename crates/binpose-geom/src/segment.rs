@@ -104,10 +104,20 @@ impl Normalization {
             }
             Ok(arr)
         };
-        Ok(Self {
-            means: to3(means, "means")?,
-            stds: to3(stds, "stds")?,
-        })
+        let (means, stds) = (to3(means, "means")?, to3(stds, "stds")?);
+        // A std of zero or less would collapse or mirror the lines; beyond the camera's range
+        // (or a mean beyond it) the lines are nowhere a camera sees.
+        if stds.iter().any(|&s| !(s > 0.0 && s <= crate::MAX_RANGE_MM))
+            || means.iter().any(|m| m.abs() > crate::MAX_RANGE_MM)
+        {
+            return Err(GeomError::BadNormalization {
+                reason: format!(
+                    "stds must be in (0, {} mm] and means within it, got means {means:?}, stds {stds:?}",
+                    crate::MAX_RANGE_MM
+                ),
+            });
+        }
+        Ok(Self { means, stds })
     }
 
     /// Map one normalised line `[x1, y1, z1, x2, y2, z2]` back to millimetres.

@@ -81,3 +81,28 @@ fn malformed_file_fails_as_a_whole() {
     assert!(serde_json::from_str::<CasesFile>(r#"{"case": []}"#).is_err());
     assert!(serde_json::from_str::<CasesFile>("not json").is_err());
 }
+
+/// Lines kilometres away, and normalisations that mirror or blow up the lines, are errors, not
+/// poses: the range limit (`MAX_RANGE_MM`) and the normalisation's bounds.
+#[test]
+fn out_of_range_lines_and_bad_normalisations_are_refused() {
+    let text = r#"{"cases": [
+ {"lines": [[300,200,1000,-300,200,1000],[-300,200,1000,-300,-200,1000],[-300,-200,1000,300,-200,1000],[300,-200,1000,300,200,1000000]],
+  "scores": [0.9,0.8,0.7,0.6], "bin_height": 200},
+ {"lines": [[3,2,0,-3,2,0],[-3,2,0,-3,-2,0],[-3,-2,0,3,-2,0],[3,-2,0,3,2,0]],
+  "scores": [0.9,0.8,0.7,0.6], "bin_height": 200, "normalized": {"means": [0,0,1000], "stds": [-100,100,1]}},
+ {"lines": [[3,2,0,-3,2,0],[-3,2,0,-3,-2,0],[-3,-2,0,3,-2,0],[3,-2,0,3,2,0]],
+  "scores": [0.9,0.8,0.7,0.6], "bin_height": 200, "normalized": {"means": [0,0,1000], "stds": [1e30,1e30,1e30]}}
+]}"#;
+    let cases: CasesFile = serde_json::from_str(text).unwrap();
+    for solver in [Solver::Paper, Solver::Robust(RobustConfig::default())] {
+        let out = solve_cases(&cases, &solver);
+        let err = |k: usize| match &out.poses[k] {
+            PoseEntry::Error { error } => error.clone(),
+            PoseEntry::Pose { .. } => panic!("{solver:?}: case {k} should fail"),
+        };
+        assert!(err(0).contains("beyond the 100000 mm"), "{}", err(0));
+        assert!(err(1).contains("stds must be in"), "{}", err(1));
+        assert!(err(2).contains("stds must be in"), "{}", err(2));
+    }
+}

@@ -20,7 +20,7 @@ use pyo3::prelude::*;
 
 /// The one-line message the CLI prints for an error (`binpose: error: MESSAGE`).
 fn message(e: &anyhow::Error) -> String {
-    format!("{e:#}").replace('\n', " ")
+    bin_cloud::error::printable(&format!("{e:#}").replace('\n', " "))
 }
 
 /// A `ValueError` with the CLI's message.

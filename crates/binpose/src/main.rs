@@ -64,7 +64,10 @@ fn main() -> ExitCode {
     linedet3d::parallel::configure_threads();
     // A bug must still end in one readable line, not a backtrace.
     std::panic::set_hook(Box::new(|info| {
-        note!("binpose: internal error: {info}");
+        note!(
+            "binpose: internal error: {}",
+            bin_cloud::error::printable(&info.to_string().replace('\n', " "))
+        );
     }));
     let cli = Cli::parse();
     let result = match cli.command {
@@ -77,7 +80,8 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            let msg = format!("{e:#}").replace('\n', " ");
+            // One printable line, whatever a file put into the message.
+            let msg = bin_cloud::error::printable(&format!("{e:#}").replace('\n', " "));
             note!("binpose: error: {msg}");
             ExitCode::FAILURE
         }

@@ -392,19 +392,26 @@ pub fn detections_from_input(
 /// hold a bin's rim, and a pose from them would be made up.
 pub const MIN_SCAN_POINTS: usize = 300;
 
-/// Refuses a scan with fewer than [`MIN_SCAN_POINTS`] valid points in front of the camera.
+/// Refuses a scan with fewer than [`MIN_SCAN_POINTS`] valid points in front of the camera and
+/// within [`binpose_geom::MAX_RANGE_MM`] of it.
 pub fn check_scan(cloud: &StructuredCloud) -> Result<()> {
+    let range = binpose_geom::MAX_RANGE_MM as f32;
     let in_front = cloud
         .points()
         .iter()
-        .filter(|p| bin_cloud::is_valid_point(p) && p[2] > 0.0)
+        .filter(|p| {
+            bin_cloud::is_valid_point(p)
+                && p[2] > 0.0
+                && (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= range
+        })
         .count();
+    let within = format!("in front of the camera (within {} m)", range / 1000.0);
     if in_front == 0 {
-        bail!("the scan has no valid points in front of the camera");
+        bail!("the scan has no valid points {within}");
     }
     if in_front < MIN_SCAN_POINTS {
         bail!(
-            "the scan has {in_front} valid point(s) in front of the camera, at least {MIN_SCAN_POINTS} are needed for a pose"
+            "the scan has {in_front} valid point(s) {within}, at least {MIN_SCAN_POINTS} are needed for a pose"
         );
     }
     Ok(())

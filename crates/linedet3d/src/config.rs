@@ -237,6 +237,13 @@ impl LetrConfig {
         }
         // Bounds on every size a card gives, checked before anything is allocated: a hostile
         // or mistyped card must be an error, not an allocation of terabytes.
+        let area = self.input_width.saturating_mul(self.input_height);
+        if area > MAX_INPUT_PIXELS {
+            return bad(format!(
+                "input {} x {} is {area} px, more than the {MAX_INPUT_PIXELS} px a network input may have",
+                self.input_width, self.input_height
+            ));
+        }
         for (name, v, lo, hi) in [
             (
                 "input_width",
@@ -300,6 +307,10 @@ impl LetrConfig {
 pub const MIN_INPUT_SIDE: usize = 16;
 /// Largest network input side (px): the published scans' full resolution.
 pub const MAX_INPUT_SIDE: usize = 2064;
+/// Largest network input area (px): 1 Mpx, five times the paper's 516 x 386. The activations
+/// of the backbone's first layers grow with the area (at 2048 x 1536 one buffer alone is
+/// 2.4 GB), so a card asking for more is refused before anything is allocated.
+pub const MAX_INPUT_PIXELS: usize = 1 << 20;
 /// Largest transformer or backbone width.
 pub const MAX_WIDTH: usize = 4096;
 /// Largest feed-forward width.
