@@ -6,7 +6,7 @@
 //! Both sides are long-lived processes speaking the same line protocol (`CASE ITERS` in, one
 //! JSON line of per-iteration milliseconds out); models are built on first use and warmed up,
 //! so process start and construction are not timed. The Rust side is the `torch_compare`
-//! bench of `linedet3d` (mimalloc) or `torch_compare_glibc` (system allocator), run with the
+//! bench of `binpose-train` (mimalloc) or `torch_compare_glibc` (system allocator), run with the
 //! environment in [`OURS_ENV`].
 
 use std::io::{BufRead, BufReader, Write};
@@ -160,7 +160,7 @@ fn build_bench(bench: &str) -> anyhow::Result<PathBuf> {
         .args([
             "bench",
             "-p",
-            "linedet3d",
+            "binpose-train",
             "--bench",
             bench,
             "--no-run",

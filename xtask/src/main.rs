@@ -38,6 +38,10 @@ enum Command {
     Compare(compare::CompareArgs),
     /// Time candle against PyTorch on the same network (benches/torch/letr_bench.py), interleaved.
     BenchTorch(bench_torch::BenchTorchArgs),
+    /// Fuzz the binpose CLI: replay fixtures/fuzz/regressions, then mutate the seeds of
+    /// fixtures/fuzz/seeds for --seconds (each case a child process with time and memory
+    /// limits); exits 1 on any failure, saved under target/fuzz.
+    Fuzz(binpose_fuzz::FuzzArgs),
 }
 
 /// The repository root (xtask lives in `ROOT/xtask`).
@@ -58,5 +62,6 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => train::run(args),
         Command::Compare(args) => compare::run(args),
         Command::BenchTorch(args) => bench_torch::run(args),
+        Command::Fuzz(args) => binpose_fuzz::run(&args).map(|_| ()),
     }
 }

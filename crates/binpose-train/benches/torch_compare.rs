@@ -6,7 +6,7 @@
 //! Protocol: reads lines `CASE ITERS` on stdin and answers each with one JSON line
 //! `{"case": .., "ms": [..], "phases_ms": {..}}` after one untimed warm-up iteration; math
 //! threads come from `RAYON_NUM_THREADS`. Run by hand:
-//! `echo "train-cpu-b16 5" | RAYON_NUM_THREADS=1 cargo bench -p linedet3d --bench torch_compare`.
+//! `echo "train-cpu-b16 5" | RAYON_NUM_THREADS=1 cargo bench -p binpose-train --bench torch_compare`.
 #![allow(clippy::unwrap_used, missing_docs)]
 
 #[global_allocator]
