@@ -42,6 +42,12 @@ enum Command {
     /// fixtures/fuzz/seeds for --seconds (each case a child process with time and memory
     /// limits); exits 1 on any failure, saved under target/fuzz.
     Fuzz(binpose_fuzz::FuzzArgs),
+    /// Record a bundle's architecture (the card's fields the weights' shapes do not show, such
+    /// as nheads) in its weights' metadata, for bundles made before `train` recorded it.
+    StampModel {
+        /// The model bundle folder (model.json + model.safetensors).
+        bundle: std::path::PathBuf,
+    },
 }
 
 /// The repository root (xtask lives in `ROOT/xtask`).
@@ -63,5 +69,12 @@ fn main() -> anyhow::Result<()> {
         Command::Compare(args) => compare::run(args),
         Command::BenchTorch(args) => bench_torch::run(args),
         Command::Fuzz(args) => binpose_fuzz::run(&args).map(|_| ()),
+        Command::StampModel { bundle } => {
+            let paths = binpose::model::BundlePaths::resolve(&bundle)?;
+            let card = binpose::model::ModelCard::read(&paths.card)?;
+            binpose::model::stamp_weights(&paths.weights, &card.config)?;
+            println!("{}: architecture recorded", paths.weights.display());
+            Ok(())
+        }
     }
 }

@@ -505,6 +505,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
     if summary.model_path != out.join(WEIGHTS_FILE) {
         std::fs::copy(&summary.model_path, out.join(WEIGHTS_FILE))?;
     }
+    // The architecture the weights' shapes do not show goes into their metadata, so a card
+    // edited later to another one is refused (see binpose::model::check_architecture).
+    binpose::model::stamp_weights(&out.join(WEIGHTS_FILE), &card.config)?;
     card.write(&out.join(CARD_FILE))?;
     plot_curves(&summary.epochs, &out.join("curves.png"))?;
     println!(

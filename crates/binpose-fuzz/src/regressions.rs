@@ -180,6 +180,15 @@ pub fn regression_cases(seeds: &Seeds) -> Result<Vec<(String, Case)>> {
         ),
     );
     add(
+        "card-nheads-64",
+        with_card(
+            "nheads 64 (the same weights split into other heads)",
+            cfg("nheads", 64.into()),
+            Expect::Failure,
+            seeds,
+        ),
+    );
+    add(
         "card-input-2048x1536",
         with_card(
             "input 2048 x 1536",

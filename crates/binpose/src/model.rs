@@ -121,6 +121,132 @@ impl ModelCard {
     }
 }
 
+/// Key of the weights' safetensors metadata that records the architecture they were trained
+/// with ([`architecture`]), written by `cargo xtask train` (and `cargo xtask stamp-model`).
+pub const ARCHITECTURE_KEY: &str = "binpose.architecture";
+
+/// Configuration fields that the weights' names and shapes do not show: a card that changes
+/// one of them runs another network on the same weights without any tensor missing or left
+/// over (`nheads` 64 instead of 4 splits the same projections into other heads).
+pub const SHAPELESS_FIELDS: [&str; 7] = [
+    "nheads",
+    "second_nheads",
+    "pre_norm",
+    "second_pre_norm",
+    "position_embedding",
+    "dilation",
+    "backbone_norm",
+];
+
+/// The [`SHAPELESS_FIELDS`] of `config`, as recorded in the weights.
+pub fn architecture(config: &LetrConfig) -> Result<serde_json::Value> {
+    let all = serde_json::to_value(config)?;
+    let mut out = serde_json::Map::new();
+    for k in SHAPELESS_FIELDS {
+        if let Some(v) = all.get(k) {
+            out.insert(k.to_string(), v.clone());
+        }
+    }
+    Ok(serde_json::Value::Object(out))
+}
+
+/// The architecture recorded in safetensors bytes (`None` when the weights record none, as
+/// the reference's checkpoints and bundles made before it was recorded).
+pub fn recorded_architecture(
+    bytes_or_header: &[u8],
+    name: &Path,
+) -> Result<Option<serde_json::Value>> {
+    let Some(n) = bytes_or_header
+        .get(..8)
+        .and_then(|h| h.try_into().ok())
+        .map(u64::from_le_bytes)
+    else {
+        return Ok(None);
+    };
+    let header = usize::try_from(n)
+        .ok()
+        .and_then(|n| bytes_or_header.get(8..8usize.checked_add(n)?));
+    let Some(header) = header else {
+        return Ok(None); // not safetensors, or truncated: the weights' reader says what
+    };
+    let json: serde_json::Value = match serde_json::from_slice(header) {
+        Ok(v) => v,
+        Err(_) => return Ok(None),
+    };
+    match json
+        .get("__metadata__")
+        .and_then(|m| m.get(ARCHITECTURE_KEY))
+    {
+        Some(serde_json::Value::String(text)) => {
+            Ok(Some(serde_json::from_str(text).with_context(|| {
+                format!(
+                    "{}: metadata {ARCHITECTURE_KEY} is not JSON",
+                    name.display()
+                )
+            })?))
+        }
+        _ => Ok(None),
+    }
+}
+
+/// The first bytes of a safetensors file: its length prefix and header (bounded by the file).
+pub fn read_safetensors_header(path: &Path) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let len = f.metadata()?.len();
+    let mut prefix = [0u8; 8];
+    if f.read_exact(&mut prefix).is_err() {
+        return Ok(Vec::new());
+    }
+    let n = u64::from_le_bytes(prefix)
+        .min(len.saturating_sub(8))
+        .min(100 << 20);
+    let mut out = prefix.to_vec();
+    f.take(n).read_to_end(&mut out)?;
+    Ok(out)
+}
+
+/// Refuses a card whose [`SHAPELESS_FIELDS`] differ from what its weights recorded.
+pub fn check_architecture(
+    card: &ModelCard,
+    recorded: Option<serde_json::Value>,
+    name: &Path,
+) -> Result<()> {
+    let Some(recorded) = recorded else {
+        return Ok(());
+    };
+    let want = architecture(&card.config)?;
+    for k in SHAPELESS_FIELDS {
+        if let (Some(a), Some(b)) = (recorded.get(k), want.get(k)) {
+            if a != b {
+                bail!(
+                    "{}: the weights were trained with {k} = {a}, the model card says {b}; the card and the weights are from different models",
+                    name.display()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Rewrites `weights` (safetensors) with `config`'s architecture in its metadata, tensors
+/// unchanged, through the atomic writer.
+pub fn stamp_weights(weights: &Path, config: &LetrConfig) -> Result<()> {
+    let bytes = std::fs::read(weights).with_context(|| format!("reading {}", weights.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not safetensors: {e}", weights.display()))?;
+    let mut meta = std::collections::HashMap::new();
+    meta.insert(
+        ARCHITECTURE_KEY.to_string(),
+        architecture(config)?.to_string(),
+    );
+    let mut tensors = st.tensors();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let out = safetensors::serialize(tensors, Some(meta))
+        .map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
+    crate::io::write_atomic(weights, &out)
+}
+
 /// The shipped model's card, built into the library (see [`SHIPPED_WEIGHTS`]).
 pub const SHIPPED_CARD: &str = include_str!("../../../fixtures/models/letr3d-cpu/model.json");
 

@@ -228,6 +228,11 @@ impl Estimator {
             )
         };
         let device = Device::Cpu;
+        let recorded = crate::model::recorded_architecture(
+            &crate::model::read_safetensors_header(&paths.weights)?,
+            &paths.weights,
+        )?;
+        crate::model::check_architecture(&card, recorded, &paths.weights).with_context(context)?;
         let tensors = linedet3d::checkpoint::read_checkpoint(&paths.weights, &device)
             .with_context(context)?;
         Self::from_parts(card, tensors, &paths.weights).with_context(context)
@@ -238,6 +243,8 @@ impl Estimator {
     pub fn shipped() -> Result<Self> {
         let name = Path::new("<shipped model>");
         let card = ModelCard::from_json(crate::model::SHIPPED_CARD, name)?;
+        let recorded = crate::model::recorded_architecture(crate::model::SHIPPED_WEIGHTS, name)?;
+        crate::model::check_architecture(&card, recorded, name)?;
         let device = Device::Cpu;
         let tensors = linedet3d::checkpoint::read_safetensors_bytes(
             crate::model::SHIPPED_WEIGHTS,

@@ -178,6 +178,28 @@ fn unused_tensors_are_an_error() {
     assert!(err.contains("encoder.layers.1"), "{err}");
 }
 
+/// A card edited to another head count than its weights were trained with runs another
+/// network on the same tensors: refused once the weights record their architecture.
+#[test]
+fn card_with_another_architecture_than_its_weights_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config();
+    write_bundle(dir.path(), &cfg);
+    binpose::model::stamp_weights(&dir.path().join("model.safetensors"), &cfg).unwrap();
+    assert!(Estimator::load(dir.path()).is_ok());
+    let mut card = ModelCard::read(&dir.path().join("model.json")).unwrap();
+    card.config.nheads = 16;
+    card.write(&dir.path().join("model.json")).unwrap();
+    let err = match Estimator::load(dir.path()) {
+        Ok(_) => panic!("a card with other heads than its weights must not load"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(
+        err.contains("nheads = 2") && err.contains("says 16"),
+        "{err}"
+    );
+}
+
 /// Weights stored as integers are refused before a network is built from them.
 #[test]
 fn integer_weights_are_refused() {
