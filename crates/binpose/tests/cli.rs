@@ -219,6 +219,34 @@ fn detect_raw_reproduces_pytorch_outputs_from_a_pth() {
     ]);
     assert_one_line_error(&out, "tiny_zip.pth");
     assert!(!bad.exists());
+
+    // A NaN in the input would make every output NaN: refused, naming the input.
+    let input = candle_core::safetensors::load(fx.join("tiny_io.safetensors"), &dev).unwrap();
+    let x = &input["input"];
+    let mut v: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+    v[5] = f32::NAN;
+    let nan = candle_core::Tensor::from_vec(v, x.dims(), &dev).unwrap();
+    let nan_path = dir.path().join("nan_in.safetensors");
+    candle_core::safetensors::save(
+        &std::collections::HashMap::from([("input".to_string(), nan)]),
+        &nan_path,
+    )
+    .unwrap();
+    let out = run(&[
+        "detect-raw",
+        "--weights",
+        fx.join("tiny_zip.pth").to_str().unwrap(),
+        "--config",
+        fx.join("tiny_config.json").to_str().unwrap(),
+        "--stage",
+        "1",
+        "--input",
+        nan_path.to_str().unwrap(),
+        "--output",
+        bad.to_str().unwrap(),
+    ]);
+    assert_one_line_error(&out, "NaN or infinite");
+    assert!(!bad.exists());
 }
 
 #[test]

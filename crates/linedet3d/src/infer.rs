@@ -49,7 +49,22 @@ pub fn read_input(path: &Path, device: &Device) -> Result<Tensor> {
             x.dims()
         )));
     }
-    Ok(x.to_dtype(DType::F32)?)
+    let x = x.to_dtype(DType::F32)?;
+    // A NaN or infinity spreads through every layer: the whole output would be NaN. The
+    // reference's loader writes missing points as zeros, so a non-finite input is corrupt.
+    let non_finite = x
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .iter()
+        .filter(|v| !v.is_finite())
+        .count();
+    if non_finite > 0 {
+        return Err(LinedetError::Input(format!(
+            "{}: `{INPUT_TENSOR}` holds {non_finite} NaN or infinite value(s); a normalised input has none (missing points are 0)",
+            path.display()
+        )));
+    }
+    Ok(x)
 }
 
 /// Runs the stage-`stage` network with the weights `weights` and the JSON configuration
