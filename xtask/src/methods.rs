@@ -75,12 +75,13 @@ pub fn letr_runs(
     Ok((results, runs))
 }
 
-/// Training time (s) recorded in a LeTR bundle's card, when there is one.
+/// Training time (s) recorded in a LeTR bundle's card, when there is one: the whole of it
+/// (`wall_seconds_total`, for a model trained in several runs), else the last run's.
 pub fn letr_training_seconds(model: &Path) -> Option<f64> {
     let est = Estimator::load(model).ok()?;
-    est.card()
-        .training
-        .get("wall_seconds_this_run")
+    let t = &est.card().training;
+    t.get("wall_seconds_total")
+        .or_else(|| t.get("wall_seconds_this_run"))
         .and_then(serde_json::Value::as_f64)
 }
 
