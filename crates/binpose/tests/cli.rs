@@ -316,29 +316,39 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
     // Without a bin height the command refuses with one line.
     assert_one_line_error(&run(&["predict", scan.to_str().unwrap()]), "bin-height");
 
-    // The height alone: the top is measured on the scan, the pose as good.
-    let json2 = dir.path().join("height_only.json");
-    let out = run(&[
-        "predict",
-        scan.to_str().unwrap(),
-        "--bin-height",
-        &h,
-        "--json",
-        json2.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
-    assert_eq!(v["top_source"]["kind"], "scan", "{v}");
-    let (d, angle) = pose_error(&v, &info["transform"]);
-    assert!(
-        d < 10.0 && angle < 1.0,
-        "height only: off by {d} mm, {angle} deg"
-    );
+    // The height alone: the top is measured on the scan. On each committed scan the pose is
+    // within 1 cm and 1 deg, or flagged unreliable (a bin whose side is out of view can be
+    // measured a quarter turn off); never a reliable wrong pose, and most are right.
+    let mut good = 0;
+    for (k, entry) in list["scans"].as_array().unwrap().iter().enumerate() {
+        let json2 = dir.path().join(format!("height_only_{k}.json"));
+        let height = format!("{}", entry["bin_height_mm"].as_f64().unwrap());
+        let path = scans.join(entry["scan"].as_str().unwrap());
+        let out = run(&[
+            "predict",
+            path.to_str().unwrap(),
+            "--bin-height",
+            &height,
+            "--json",
+            json2.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
+        assert_eq!(v["top_source"]["kind"], "scan", "{v}");
+        let (d, angle) = pose_error(&v, &entry["transform"]);
+        let right = d < 10.0 && angle < 1.0;
+        assert!(
+            right || v["reliable"] == false,
+            "height only, scan {k}: off by {d} mm, {angle} deg and called reliable"
+        );
+        good += usize::from(right && v["reliable"] == true);
+    }
+    assert!(good >= 2, "only {good} of 3 height-only poses right and reliable");
     // Implausible sizes are refused before anything runs.
     let out = run(&[
         "predict",
