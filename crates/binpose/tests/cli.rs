@@ -348,7 +348,10 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
         );
         good += usize::from(right && v["reliable"] == true);
     }
-    assert!(good >= 2, "only {good} of 3 height-only poses right and reliable");
+    assert!(
+        good >= 2,
+        "only {good} of 3 height-only poses right and reliable"
+    );
     // Implausible sizes are refused before anything runs.
     let out = run(&[
         "predict",
