@@ -242,6 +242,54 @@ pub(crate) fn exr_table(b: &[u8]) -> Option<(usize, usize)> {
     (count > 0 && first < b.len()).then_some((p, count))
 }
 
+/// Points every chunk-table entry at the first chunk; false when no table is found.
+pub(crate) fn chunks_at_one_offset(b: &mut [u8]) -> bool {
+    let Some((table, count)) = exr_table(b) else {
+        return false;
+    };
+    let first: [u8; 8] = match b[table..table + 8].try_into() {
+        Ok(f) => f,
+        Err(_) => return false,
+    };
+    for i in 1..count {
+        b[table + 8 * i..table + 8 * i + 8].copy_from_slice(&first);
+    }
+    true
+}
+
+/// Makes every chunk claim row 0 (the table intact); false when no table is found.
+pub(crate) fn chunks_all_row_0(b: &mut [u8]) -> bool {
+    let Some((table, count)) = exr_table(b) else {
+        return false;
+    };
+    for i in 0..count {
+        let entry = b[table + 8 * i..table + 8 * i + 8]
+            .try_into()
+            .unwrap_or([0; 8]);
+        let at = u64::from_le_bytes(entry) as usize;
+        if at + 4 <= b.len() {
+            b[at..at + 4].copy_from_slice(&0i32.to_le_bytes());
+        }
+    }
+    true
+}
+
+/// Sets the first byte of the first channel's name; false when there is no channel list.
+pub(crate) fn channel_name_byte(b: &mut [u8], byte: u8) -> bool {
+    let Some(at) = find(b, b"channels", 0) else {
+        return false;
+    };
+    // name \0 type ("chlist") \0 size (4 bytes), then the first channel's name
+    let name_at = at + "channels".len() + 1 + "chlist".len() + 1 + 4;
+    match b.get_mut(name_at) {
+        Some(c) => {
+            *c = byte;
+            true
+        }
+        None => false,
+    }
+}
+
 pub(crate) fn find(hay: &[u8], needle: &[u8], from: usize) -> Option<usize> {
     (from..hay.len().saturating_sub(needle.len())).find(|&i| &hay[i..i + needle.len()] == needle)
 }
@@ -283,50 +331,25 @@ fn exr_case(seeds: &Seeds, rng: &mut impl Rng) -> Case {
                 None => mutate_bytes(&mut b, rng, 0..header_end),
             }
         }
-        6 => match exr_table(&b) {
-            Some((table, count)) => {
-                let first = b[table..table + 8].to_vec();
-                for i in 1..count {
-                    b[table + 8 * i..table + 8 * i + 8].copy_from_slice(&first);
-                }
-                expect = Expect::Failure;
-                "every chunk-table entry points at the first chunk".into()
-            }
-            None => mutate_bytes(&mut b, rng, 0..header_end),
-        },
-        7 => match exr_table(&b) {
-            Some((table, count)) => {
-                for i in 0..count {
-                    let at = u64::from_le_bytes(
-                        b[table + 8 * i..table + 8 * i + 8]
-                            .try_into()
-                            .unwrap_or([0; 8]),
-                    ) as usize;
-                    if at + 4 <= b.len() {
-                        b[at..at + 4].copy_from_slice(&0i32.to_le_bytes());
-                    }
-                }
-                expect = Expect::Failure;
-                "every chunk claims row 0".into()
-            }
-            None => mutate_bytes(&mut b, rng, 0..header_end),
-        },
-        8 => {
-            // a channel name with control characters
-            match find(&b, b"channels", 0) {
-                Some(at) => {
-                    let name_at = at + "channels".len() + 1 + "chlist".len() + 1 + 4;
-                    if name_at < b.len() {
-                        b[name_at] = [0x1b, b'\r', b'\n', 0x07]
-                            .choose(rng)
-                            .copied()
-                            .unwrap_or(0x1b);
-                    }
-                    "a channel name with a control character".into()
-                }
-                None => mutate_bytes(&mut b, rng, 0..header_end),
-            }
+        6 if chunks_at_one_offset(&mut b) => {
+            expect = Expect::Failure;
+            "every chunk-table entry points at the first chunk".into()
         }
+        7 if chunks_all_row_0(&mut b) => {
+            expect = Expect::Failure;
+            "every chunk claims row 0".into()
+        }
+        8 if channel_name_byte(
+            &mut b,
+            [0x1b, b'\r', b'\n', 0x07]
+                .choose(rng)
+                .copied()
+                .unwrap_or(0x1b),
+        ) =>
+        {
+            "a channel name with a control character".into()
+        }
+        6..=8 => mutate_bytes(&mut b, rng, 0..header_end),
         _ => {
             let len = *[1u64 << 31, 3 << 30, 1 << 33]
                 .choose(rng)

@@ -9,7 +9,7 @@ use bin_cloud::StructuredCloud;
 use serde_json::Value;
 
 use crate::case::{Case, Expect, StdoutKind};
-use crate::gen::{exr_table, find, finish, fmt, spec, Seeds};
+use crate::gen::{find, finish, fmt, spec, Seeds};
 
 /// `predict {dir}/SCAN --model MODEL --bin-height H [--bin-top L W] --json {dir}/out.json`.
 fn predict_args(scan: &str, model: &str, h: f64, top: Option<[f64; 2]>) -> Vec<String> {
@@ -91,10 +91,7 @@ fn exr_of(cloud: &StructuredCloud) -> Result<Vec<u8>> {
 
 fn exr_channel_byte(seeds: &Seeds, byte: u8) -> Vec<u8> {
     let mut b = seeds.exr.clone();
-    if let Some(at) = find(&b, b"channels", 0) {
-        let name_at = at + "channels".len() + 1 + "chlist".len() + 1 + 4;
-        b[name_at] = byte;
-    }
+    crate::gen::channel_name_byte(&mut b, byte);
     b
 }
 
@@ -393,12 +390,8 @@ pub fn regression_cases(seeds: &Seeds) -> Result<Vec<(String, Case)>> {
         c.spec.sparse.insert("scan.exr".into(), 2 << 30);
         add("exr-sparse-2gb", c);
     }
-    if let Some((table, count)) = exr_table(&seeds.exr) {
-        let mut b = seeds.exr.clone();
-        let first = b[table..table + 8].to_vec();
-        for i in 1..count {
-            b[table + 8 * i..table + 8 * i + 8].copy_from_slice(&first);
-        }
+    let mut b = seeds.exr.clone();
+    if crate::gen::chunks_at_one_offset(&mut b) {
         add(
             "exr-chunks-one-offset",
             with_file(
@@ -410,11 +403,9 @@ pub fn regression_cases(seeds: &Seeds) -> Result<Vec<(String, Case)>> {
                 seeds,
             ),
         );
-        let mut b = seeds.exr.clone();
-        for i in 0..count {
-            let at = u64::from_le_bytes(b[table + 8 * i..table + 8 * i + 8].try_into()?) as usize;
-            b[at..at + 4].copy_from_slice(&0i32.to_le_bytes());
-        }
+    }
+    let mut b = seeds.exr.clone();
+    if crate::gen::chunks_all_row_0(&mut b) {
         add(
             "exr-chunks-all-row-0",
             with_file(

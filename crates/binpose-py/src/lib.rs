@@ -34,8 +34,7 @@ fn read_error(e: anyhow::Error) -> PyErr {
     let io = e
         .chain()
         .any(|c| c.downcast_ref::<std::io::Error>().is_some());
-    let not_a_file = message(&e).contains("not a regular file");
-    if io || not_a_file {
+    if io {
         PyOSError::new_err(message(&e))
     } else {
         PyValueError::new_err(message(&e))
@@ -43,14 +42,11 @@ fn read_error(e: anyhow::Error) -> PyErr {
 }
 
 fn solver_kind(name: &str) -> PyResult<SolverKind> {
-    match name {
-        "paper" => Ok(SolverKind::Paper),
-        "robust" => Ok(SolverKind::Robust),
-        "refined" => Ok(SolverKind::Refined),
-        other => Err(PyValueError::new_err(format!(
-            "solver must be \"paper\", \"robust\" or \"refined\", got {other:?}"
-        ))),
-    }
+    SolverKind::from_name(name).ok_or_else(|| {
+        PyValueError::new_err(format!(
+            "solver must be \"paper\", \"robust\" or \"refined\", got {name:?}"
+        ))
+    })
 }
 
 /// The cloud as an `(H, W, 3)` float32 array, mm, missing points 0.
@@ -366,12 +362,7 @@ impl Prediction {
     /// Where `top_mm` came from: "given", "scan", "segments" or "unknown".
     #[getter]
     fn top_source(&self) -> &'static str {
-        match self.report.top_source {
-            pipeline::TopSource::Given => "given",
-            pipeline::TopSource::Scan { .. } => "scan",
-            pipeline::TopSource::Segments => "segments",
-            pipeline::TopSource::Unknown => "unknown",
-        }
+        self.report.top_source.kind()
     }
 
     /// A warning about the estimate, or None.

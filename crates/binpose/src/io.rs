@@ -61,10 +61,15 @@ pub struct Scan {
 pub fn read_scan(path: &Path) -> Result<Scan> {
     let meta = std::fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
     if !meta.is_file() {
-        bail!(
-            "{}: not a regular file (a folder, FIFO or device); give a scan file",
-            path.display()
-        );
+        // An I/O error (not a format error): the file system holds no scan there.
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!(
+                "{}: not a regular file (a folder, FIFO or device); give a scan file",
+                path.display()
+            ),
+        )
+        .into());
     }
     match ScanFormat::detect(path)? {
         ScanFormat::Exr => {

@@ -150,60 +150,26 @@ pub fn architecture(config: &LetrConfig) -> Result<serde_json::Value> {
     Ok(serde_json::Value::Object(out))
 }
 
-/// The architecture recorded in safetensors bytes (`None` when the weights record none, as
-/// the reference's checkpoints and bundles made before it was recorded).
-pub fn recorded_architecture(
-    bytes_or_header: &[u8],
-    name: &Path,
-) -> Result<Option<serde_json::Value>> {
-    let Some(n) = bytes_or_header
-        .get(..8)
-        .and_then(|h| h.try_into().ok())
-        .map(u64::from_le_bytes)
+/// The architecture recorded in a safetensors file's bytes (`None` when its metadata records
+/// none, as the reference's checkpoints and bundles made before it was recorded, or when the
+/// bytes are not safetensors: the weights' reader then says what is wrong).
+pub fn recorded_architecture(bytes: &[u8], name: &Path) -> Result<Option<serde_json::Value>> {
+    let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(bytes) else {
+        return Ok(None);
+    };
+    let Some(text) = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(ARCHITECTURE_KEY))
     else {
         return Ok(None);
     };
-    let header = usize::try_from(n)
-        .ok()
-        .and_then(|n| bytes_or_header.get(8..8usize.checked_add(n)?));
-    let Some(header) = header else {
-        return Ok(None); // not safetensors, or truncated: the weights' reader says what
-    };
-    let json: serde_json::Value = match serde_json::from_slice(header) {
-        Ok(v) => v,
-        Err(_) => return Ok(None),
-    };
-    match json
-        .get("__metadata__")
-        .and_then(|m| m.get(ARCHITECTURE_KEY))
-    {
-        Some(serde_json::Value::String(text)) => {
-            Ok(Some(serde_json::from_str(text).with_context(|| {
-                format!(
-                    "{}: metadata {ARCHITECTURE_KEY} is not JSON",
-                    name.display()
-                )
-            })?))
-        }
-        _ => Ok(None),
-    }
-}
-
-/// The first bytes of a safetensors file: its length prefix and header (bounded by the file).
-pub fn read_safetensors_header(path: &Path) -> Result<Vec<u8>> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
-    let len = f.metadata()?.len();
-    let mut prefix = [0u8; 8];
-    if f.read_exact(&mut prefix).is_err() {
-        return Ok(Vec::new());
-    }
-    let n = u64::from_le_bytes(prefix)
-        .min(len.saturating_sub(8))
-        .min(100 << 20);
-    let mut out = prefix.to_vec();
-    f.take(n).read_to_end(&mut out)?;
-    Ok(out)
+    Ok(Some(serde_json::from_str(text).with_context(|| {
+        format!(
+            "{}: metadata {ARCHITECTURE_KEY} is not JSON",
+            name.display()
+        )
+    })?))
 }
 
 /// Refuses a card whose [`SHAPELESS_FIELDS`] differ from what its weights recorded.

@@ -33,6 +33,9 @@ pub enum SolverKind {
 }
 
 impl SolverKind {
+    /// Every solver.
+    pub const ALL: [SolverKind; 3] = [SolverKind::Paper, SolverKind::Robust, SolverKind::Refined];
+
     /// Lower-case name, as in reports.
     pub fn name(self) -> &'static str {
         match self {
@@ -40,6 +43,11 @@ impl SolverKind {
             SolverKind::Robust => "robust",
             SolverKind::Refined => "refined",
         }
+    }
+
+    /// The solver of a [`SolverKind::name`].
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
     }
 }
 
@@ -112,6 +120,18 @@ pub enum TopSource {
     Segments,
     /// Not known and not needed (the paper's procedure uses only the height).
     Unknown,
+}
+
+impl TopSource {
+    /// The name of the variant, as the JSON's `kind`.
+    pub fn kind(self) -> &'static str {
+        match self {
+            TopSource::Given => "given",
+            TopSource::Scan { .. } => "scan",
+            TopSource::Segments => "segments",
+            TopSource::Unknown => "unknown",
+        }
+    }
 }
 
 /// A solved pose with how well it fits.
@@ -228,14 +248,20 @@ impl Estimator {
             )
         };
         let device = Device::Cpu;
-        let recorded = crate::model::recorded_architecture(
-            &crate::model::read_safetensors_header(&paths.weights)?,
-            &paths.weights,
-        )?;
-        crate::model::check_architecture(&card, recorded, &paths.weights).with_context(context)?;
-        let tensors = linedet3d::checkpoint::read_checkpoint(&paths.weights, &device)
-            .with_context(context)?;
-        Self::from_parts(card, tensors, &paths.weights).with_context(context)
+        match linedet3d::checkpoint::detect_format(&paths.weights).with_context(context)? {
+            // One read: the metadata (the recorded architecture) and the tensors from the same
+            // bytes.
+            linedet3d::checkpoint::CheckpointFormat::Safetensors => {
+                let bytes = std::fs::read(&paths.weights)
+                    .with_context(|| format!("reading {}", paths.weights.display()))?;
+                Self::from_safetensors(card, &bytes, &paths.weights).with_context(context)
+            }
+            linedet3d::checkpoint::CheckpointFormat::PthZip => {
+                let tensors = linedet3d::checkpoint::read_checkpoint(&paths.weights, &device)
+                    .with_context(context)?;
+                Self::from_parts(card, tensors, &paths.weights).with_context(context)
+            }
+        }
     }
 
     /// The model shipped with binpose, built into the library ([`crate::model::SHIPPED_CARD`],
@@ -243,14 +269,15 @@ impl Estimator {
     pub fn shipped() -> Result<Self> {
         let name = Path::new("<shipped model>");
         let card = ModelCard::from_json(crate::model::SHIPPED_CARD, name)?;
-        let recorded = crate::model::recorded_architecture(crate::model::SHIPPED_WEIGHTS, name)?;
+        Self::from_safetensors(card, crate::model::SHIPPED_WEIGHTS, name)
+    }
+
+    /// The network of `card` from safetensors bytes: the architecture they record checked
+    /// against the card before any tensor is built.
+    fn from_safetensors(card: ModelCard, bytes: &[u8], name: &Path) -> Result<Self> {
+        let recorded = crate::model::recorded_architecture(bytes, name)?;
         crate::model::check_architecture(&card, recorded, name)?;
-        let device = Device::Cpu;
-        let tensors = linedet3d::checkpoint::read_safetensors_bytes(
-            crate::model::SHIPPED_WEIGHTS,
-            name,
-            &device,
-        )?;
+        let tensors = linedet3d::checkpoint::read_safetensors_bytes(bytes, name, &Device::Cpu)?;
         Self::from_parts(card, tensors, name)
     }
 
