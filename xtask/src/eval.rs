@@ -80,6 +80,11 @@ pub struct EvalArgs {
     /// around the first pass's segments, the zoom pass). Default: the model card's.
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
     pub passes: Option<u8>,
+    /// Views the network reads each scan in: 1 (as it is), 2 (also mirrored left-right) or 4
+    /// (also mirrored top-bottom and turned half a turn), segments averaged over the views.
+    /// Default: the model card's `flip_views`.
+    #[arg(long, value_parser = binpose::pipeline::parse_flip_views)]
+    pub flip_views: Option<u8>,
     /// What the solvers are told of the bin's size (`--method letr`): `full` (height, length
     /// and width of the dataset's bin model), `height` (the height only, as `binpose predict
     /// --bin-height`: the top is estimated) or `nominal` (length and width off by
@@ -169,6 +174,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let mut est = Estimator::load(&model_path)?;
     if let Some(p) = args.passes {
         est.set_zoom(p == 2);
+    }
+    if let Some(v) = args.flip_views {
+        est.set_flip_views(v)?;
     }
     let solvers: Vec<SolverKind> = match args.solver {
         SolverChoice::Paper => vec![SolverKind::Paper],

@@ -489,6 +489,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         config: cfg.network_for(cfg.stages.last().context("no stages")?),
         normalization: summary.normalization,
         zoom_pass: false,
+        flip_views: 1,
         training: serde_json::json!({
             "preset": args.preset.name(),
             "stages": cfg.stages,

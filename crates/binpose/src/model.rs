@@ -39,6 +39,19 @@ pub struct ModelCard {
     /// segments, see `Estimator::set_zoom`); chosen on the validation split.
     #[serde(default)]
     pub zoom_pass: bool,
+    /// Views the network reads each scan in by default (1, 2 or 4: the scan itself, mirrored
+    /// left-right, mirrored top-bottom, turned half a turn), their segments averaged; see
+    /// `Estimator::set_flip_views`. Chosen on the validation split.
+    #[serde(default = "one_view", skip_serializing_if = "is_one_view")]
+    pub flip_views: u8,
+}
+
+fn one_view() -> u8 {
+    1
+}
+
+fn is_one_view(v: &u8) -> bool {
+    *v == 1
 }
 
 /// Where a bundle's two files are.

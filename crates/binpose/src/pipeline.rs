@@ -177,6 +177,7 @@ pub struct Estimator {
     device: Device,
     scratch: Vec<[f32; 3]>,
     zoom: bool,
+    flip_views: u8,
 }
 
 /// Points within this distance (mm) of a first-pass segment mark the zoom pass's crop.
@@ -301,12 +302,15 @@ impl Estimator {
             );
         }
         let zoom = card.zoom_pass;
+        let flip_views = card.flip_views;
+        check_flip_views(flip_views).with_context(|| format!("{}: flip_views", name.display()))?;
         Ok(Self {
             card,
             detector,
             device,
             scratch: Vec::new(),
             zoom,
+            flip_views,
         })
     }
 
@@ -344,10 +348,29 @@ impl Estimator {
         }
     }
 
-    /// One pass of the network over the whole scan.
+    /// One pass of the network over the whole scan (in each of the flip views, one batch).
     pub fn detect_once(&mut self, cloud: &StructuredCloud) -> Result<Detections> {
         let (x, norm) = self.input_tensor(cloud)?;
-        detections_from_input(&self.detector, &x, &norm)
+        if self.flip_views == 1 {
+            return detections_from_input(&self.detector, &x, &norm);
+        }
+        detections_from_flipped_inputs(&self.detector, &x, &norm, self.flip_views)
+    }
+
+    /// How many views the network reads each scan in: 1 (the scan as it is), 2 (also mirrored
+    /// left-right: image columns reversed, x negated) or 4 (also mirrored top-bottom, rows
+    /// reversed and y negated, and both: the camera turned half a turn about its axis). Each
+    /// view's segments are mapped back, matched to the first view's and averaged
+    /// ([`fuse_views`]): test-time augmentation, one batch of the network.
+    pub fn set_flip_views(&mut self, views: u8) -> Result<()> {
+        check_flip_views(views)?;
+        self.flip_views = views;
+        Ok(())
+    }
+
+    /// The views [`Estimator::detect`] reads each scan in (see [`Estimator::set_flip_views`]).
+    pub fn flip_views(&self) -> u8 {
+        self.flip_views
     }
 
     /// Turns the zoom pass on or off: a second pass of the network over the part of the scan
@@ -362,6 +385,181 @@ impl Estimator {
     pub fn zoom(&self) -> bool {
         self.zoom
     }
+}
+
+/// Reads a number of flip views (`--flip-views`): 1, 2 or 4.
+pub fn parse_flip_views(s: &str) -> std::result::Result<u8, String> {
+    match s.trim().parse::<u8>() {
+        Ok(v @ (1 | 2 | 4)) => Ok(v),
+        _ => Err(format!("the flip views are 1, 2 or 4, got {s:?}")),
+    }
+}
+
+/// Refuses a number of flip views other than 1, 2 or 4.
+pub fn check_flip_views(views: u8) -> Result<()> {
+    if !matches!(views, 1 | 2 | 4) {
+        bail!("the flip views are 1, 2 or 4, got {views}");
+    }
+    Ok(())
+}
+
+/// The `[V, 3, H, W]` batch of the flip views of one normalised input `[1, 3, H, W]`: view 0
+/// the input, 1 columns reversed and channel x negated, 2 rows reversed and y negated, 3 both.
+/// Negating a normalised channel mirrors the scene about its normalisation centre, so a
+/// segment `s` of view `v` is `flip_segment(s, v)` in the input's normalised frame. Missing
+/// points (zeros) stay zeros.
+pub fn flipped_batch(x: &Tensor, views: u8) -> Result<Tensor> {
+    check_flip_views(views)?;
+    let (n, c, h, w) = x.dims4()?;
+    if n != 1 || c != 3 {
+        bail!("flip views need one [1, 3, H, W] input, got {:?}", x.dims());
+    }
+    let data: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    let plane = h * w;
+    let mut out = Vec::with_capacity(data.len() * views as usize);
+    for v in 0..views {
+        let (flip_cols, flip_rows) = (v & 1 == 1, v & 2 == 2);
+        for ch in 0..3 {
+            let sign = if (ch == 0 && flip_cols) || (ch == 1 && flip_rows) {
+                -1.0
+            } else {
+                1.0
+            };
+            let src = &data[ch * plane..(ch + 1) * plane];
+            for row in 0..h {
+                let r = if flip_rows { h - 1 - row } else { row };
+                for col in 0..w {
+                    let k = if flip_cols { w - 1 - col } else { col };
+                    out.push(sign * src[r * w + k]);
+                }
+            }
+        }
+    }
+    Ok(Tensor::from_vec(
+        out,
+        (views as usize, 3, h, w),
+        x.device(),
+    )?)
+}
+
+/// Maps a normalised segment of flip view `view` (see [`flipped_batch`]) back to the input's
+/// normalised frame (each flip is its own inverse).
+pub fn flip_segment(s: &[f64; 6], view: u8) -> [f64; 6] {
+    let mut o = *s;
+    if view & 1 == 1 {
+        o[0] = -o[0];
+        o[3] = -o[3];
+    }
+    if view & 2 == 2 {
+        o[1] = -o[1];
+        o[4] = -o[4];
+    }
+    o
+}
+
+/// Averages the segments of several views of one scan (each `(segment, score)` in one frame):
+/// every segment of view 0 is matched to one segment of each other view (greedily, smallest
+/// endpoint distance first, either endpoint order), the endpoints averaged in view 0's order
+/// and the scores averaged. Returns view 0's segments so fused, best score first.
+pub fn fuse_views(views: &[Vec<([f64; 6], f64)>]) -> Vec<([f64; 6], f64)> {
+    let Some(first) = views.first() else {
+        return Vec::new();
+    };
+    let mut sums: Vec<([f64; 6], f64, f64)> = first.iter().map(|(s, p)| (*s, *p, 1.0)).collect();
+    for other in &views[1..] {
+        let mut pairs: Vec<(f64, usize, usize, bool)> = Vec::new();
+        for (i, (a, _)) in first.iter().enumerate() {
+            for (j, (b, _)) in other.iter().enumerate() {
+                let (d, swapped) = endpoint_distance(a, b);
+                pairs.push((d, i, j, swapped));
+            }
+        }
+        pairs.sort_by(|x, y| x.0.total_cmp(&y.0));
+        let (mut used_i, mut used_j) = (vec![false; first.len()], vec![false; other.len()]);
+        for (_, i, j, swapped) in pairs {
+            if used_i[i] || used_j[j] {
+                continue;
+            }
+            used_i[i] = true;
+            used_j[j] = true;
+            let (b, p) = &other[j];
+            let b = if swapped { swap_ends(b) } else { *b };
+            for (acc, v) in sums[i].0.iter_mut().zip(b) {
+                *acc += v;
+            }
+            sums[i].1 += p;
+            sums[i].2 += 1.0;
+        }
+    }
+    let mut fused: Vec<([f64; 6], f64)> = sums
+        .into_iter()
+        .map(|(s, p, n)| (s.map(|v| v / n), p / n))
+        .collect();
+    fused.sort_by(|a, b| b.1.total_cmp(&a.1));
+    fused
+}
+
+/// The segment with its endpoints swapped.
+fn swap_ends(s: &[f64; 6]) -> [f64; 6] {
+    [s[3], s[4], s[5], s[0], s[1], s[2]]
+}
+
+/// L1 distance of two segments' endpoints in the better of the two orders, and whether that
+/// order is `b`'s swapped one.
+fn endpoint_distance(a: &[f64; 6], b: &[f64; 6]) -> (f64, bool) {
+    let l1 = |x: &[f64; 6], y: &[f64; 6]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).sum::<f64>();
+    let (straight, swapped) = (l1(a, b), l1(a, &swap_ends(b)));
+    if swapped < straight {
+        (swapped, true)
+    } else {
+        (straight, false)
+    }
+}
+
+/// [`detections_from_input`] over the flip views of `x` (one batch), the views' segments
+/// mapped back and fused ([`fuse_views`]).
+pub fn detections_from_flipped_inputs(
+    detector: &Detector,
+    x: &Tensor,
+    normalization: &Normalization,
+    views: u8,
+) -> Result<Detections> {
+    let batch = flipped_batch(x, views)?;
+    let out = detector.infer(&batch)?;
+    let probs: Vec<Vec<Vec<f32>>> = candle_nn::ops::softmax(&out.pred_logits, 2)?.to_vec3()?;
+    let lines: Vec<Vec<Vec<f32>>> = out.pred_lines.to_vec3()?;
+    let per_view: Vec<Vec<([f64; 6], f64)>> = lines
+        .iter()
+        .zip(&probs)
+        .enumerate()
+        .map(|(v, (lv, pv))| {
+            lv.iter()
+                .zip(pv)
+                .map(|(l, p)| {
+                    let s: [f64; 6] =
+                        std::array::from_fn(|k| l.get(k).copied().unwrap_or(f32::NAN) as f64);
+                    (
+                        flip_segment(&s, v as u8),
+                        p.first().copied().unwrap_or(0.0) as f64,
+                    )
+                })
+                .collect()
+        })
+        .collect();
+    let fused = fuse_views(&per_view);
+    if fused
+        .iter()
+        .any(|(s, p)| !p.is_finite() || s.iter().any(|v| !v.is_finite()))
+    {
+        bail!("the network produced non-finite outputs");
+    }
+    Ok(Detections {
+        segments_mm: fused
+            .iter()
+            .map(|(s, _)| normalization.denormalize_segment(s))
+            .collect(),
+        scores: fused.iter().map(|d| d.1).collect(),
+    })
 }
 
 /// Resizes and normalises `cloud` into a `[1, 3, height, width]` input; `scratch` is reused.

@@ -38,6 +38,7 @@ fn write_bundle(dir: &Path, cfg: &LetrConfig) {
         config: cfg.clone(),
         normalization: Normalization::new([0.0, 0.0, 1200.0], [300.0, 250.0, 400.0]).unwrap(),
         zoom_pass: false,
+        flip_views: 1,
         training: serde_json::Value::Null,
     };
     card.write(&dir.join("model.json")).unwrap();
@@ -444,4 +445,120 @@ fn fallback_reports_every_solver() {
     for name in ["refined", "robust", "paper"] {
         assert!(msg.contains(&format!("{name} solver failed")), "{msg}");
     }
+}
+
+/// The flip views' batch: view 1 reverses the columns and negates x, view 2 reverses the rows
+/// and negates y, view 3 both; z is never negated; missing points (zeros) stay zeros.
+#[test]
+#[allow(clippy::needless_range_loop)]
+fn flipped_batch_mirrors_the_input() {
+    use binpose::pipeline::{flip_segment, flipped_batch};
+    let (h, w) = (2usize, 3usize);
+    // value = 100 * channel + 10 * row + col + 1, one missing point (zeros) at (1, 2).
+    let mut data = vec![0f32; 3 * h * w];
+    for c in 0..3 {
+        for r in 0..h {
+            for k in 0..w {
+                if (r, k) != (1, 2) {
+                    data[c * h * w + r * w + k] = (100 * c + 10 * r + k + 1) as f32;
+                }
+            }
+        }
+    }
+    let x = candle_core::Tensor::from_vec(data.clone(), (1, 3, h, w), &Device::Cpu).unwrap();
+    let b = flipped_batch(&x, 4).unwrap();
+    assert_eq!(b.dims(), &[4, 3, h, w]);
+    let v: Vec<Vec<Vec<Vec<f32>>>> = (0..4)
+        .map(|i| b.get(i).unwrap().to_vec3::<f32>().unwrap())
+        .collect();
+    let at = |c: usize, r: usize, k: usize| data[c * h * w + r * w + k];
+    for r in 0..h {
+        for k in 0..w {
+            for c in 0..3 {
+                assert_eq!(v[0][c][r][k], at(c, r, k));
+                let s1 = if c == 0 { -1.0 } else { 1.0 };
+                assert_eq!(v[1][c][r][k], s1 * at(c, r, w - 1 - k));
+                let s2 = if c == 1 { -1.0 } else { 1.0 };
+                assert_eq!(v[2][c][r][k], s2 * at(c, h - 1 - r, k));
+                let s3 = if c < 2 { -1.0 } else { 1.0 };
+                assert_eq!(v[3][c][r][k], s3 * at(c, h - 1 - r, w - 1 - k));
+            }
+        }
+    }
+    assert_eq!(v[3][0][0][0], 0.0, "the missing point stays missing");
+    let s = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+    assert_eq!(flip_segment(&s, 1), [-1.0, 2.0, 3.0, -4.0, 5.0, 6.0]);
+    assert_eq!(flip_segment(&s, 2), [1.0, -2.0, 3.0, 4.0, -5.0, 6.0]);
+    for view in 0..4 {
+        assert_eq!(flip_segment(&flip_segment(&s, view), view), s);
+    }
+    assert!(flipped_batch(&x, 3).is_err());
+}
+
+/// Fusing views matches each segment of the first view to its counterpart in the others
+/// (whatever their order and endpoint order) and averages them.
+#[test]
+fn fuse_views_averages_matched_segments() {
+    use binpose::pipeline::fuse_views;
+    let a = [0.0, 0.0, 1.0, 1.0, 0.0, 1.0];
+    let b = [1.0, 0.0, 1.0, 1.0, 1.0, 1.0];
+    let c = [1.0, 1.0, 1.0, 0.0, 1.0, 1.0];
+    let shift = |s: [f64; 6], d: f64| s.map(|v| v + d);
+    let swap = |s: [f64; 6]| [s[3], s[4], s[5], s[0], s[1], s[2]];
+    let first = vec![(a, 0.9), (b, 0.8), (c, 0.1)];
+    // The second view: other order, b's endpoints swapped, every coordinate 0.02 off.
+    let second = vec![
+        (shift(c, 0.02), 0.3),
+        (swap(shift(b, 0.02)), 0.6),
+        (shift(a, 0.02), 0.7),
+    ];
+    let fused = fuse_views(&[first.clone(), second]);
+    assert_eq!(fused.len(), 3);
+    let expect = [
+        (shift(a, 0.01), 0.8),
+        (shift(b, 0.01), 0.7),
+        (shift(c, 0.01), 0.2),
+    ];
+    for ((s, p), (es, ep)) in fused.iter().zip(expect) {
+        assert!((p - ep).abs() < 1e-12, "score {p} != {ep}");
+        for (x, y) in s.iter().zip(es) {
+            assert!((x - y).abs() < 1e-12, "{s:?} != {es:?}");
+        }
+    }
+    // One view is that view.
+    assert_eq!(fuse_views(std::slice::from_ref(&first)), first);
+    assert!(fuse_views(&[]).is_empty());
+}
+
+/// Flip views run through the estimator (one batch), and a card or a setting with a number
+/// of views other than 1, 2 or 4 is refused.
+#[test]
+fn flip_views_run_and_bad_counts_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config();
+    write_bundle(dir.path(), &cfg);
+    let mut est = Estimator::load(dir.path()).unwrap();
+    assert_eq!(est.flip_views(), 1, "the card's default");
+    let cloud = plane_cloud();
+    let single = est.detect(&cloud).unwrap();
+    for views in [2, 4] {
+        est.set_flip_views(views).unwrap();
+        let fused = est.detect(&cloud).unwrap();
+        assert_eq!(fused.segments_mm.len(), single.segments_mm.len());
+        assert!(fused.segments_mm.iter().flatten().all(|v| v.is_finite()));
+        assert_ne!(fused.segments_mm, single.segments_mm, "{views} views");
+    }
+    let err = est.set_flip_views(3).unwrap_err().to_string();
+    assert!(err.contains("1, 2 or 4"), "{err}");
+    assert_eq!(est.flip_views(), 4, "a refused setting changes nothing");
+    let card_path = dir.path().join("model.json");
+    let text = std::fs::read_to_string(&card_path).unwrap();
+    let mut card: serde_json::Value = serde_json::from_str(&text).unwrap();
+    card["flip_views"] = serde_json::json!(3);
+    std::fs::write(&card_path, card.to_string()).unwrap();
+    let err = format!("{:#}", Estimator::load(dir.path()).err().unwrap());
+    assert!(
+        err.contains("flip_views") && err.contains("1, 2 or 4"),
+        "{err}"
+    );
 }

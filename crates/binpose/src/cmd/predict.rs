@@ -55,6 +55,11 @@ pub struct PredictArgs {
     /// pass's segments, the zoom pass). Default: the model card's `zoom_pass`.
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=2))]
     pub passes: Option<u8>,
+    /// Views the network reads each scan in: 1 (as it is), 2 (also mirrored left-right) or 4
+    /// (also mirrored top-bottom and turned half a turn), segments averaged over the views.
+    /// Default: the model card's `flip_views`.
+    #[arg(long, value_parser = binpose::pipeline::parse_flip_views)]
+    pub flip_views: Option<u8>,
 }
 
 fn bin_size(args: &PredictArgs) -> Result<BinSize> {
@@ -121,6 +126,9 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let mut est = Estimator::load(&model)?;
     if let Some(p) = args.passes {
         est.set_zoom(p == 2);
+    }
+    if let Some(v) = args.flip_views {
+        est.set_flip_views(v)?;
     }
     if !args.scan.is_dir() {
         let outs = [&args.json, &args.png, &args.ply];
