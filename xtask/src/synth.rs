@@ -67,7 +67,7 @@ pub enum Stress {
     Neighbour,
     /// Dark bins with few returns: 20-40% of pixels drop out, noise 1-3 mm, large holes.
     Dark,
-    /// Oblique views: the camera up to 40 deg off the bin's axis, from far.
+    /// Oblique views: the camera 20-40 deg off the bin's axis, from far.
     Oblique,
 }
 
@@ -112,6 +112,7 @@ impl Stress {
                 c.sensor.blob_radius_fraction = (0.03, 0.08);
             }
             Stress::Oblique => {
+                c.view.min_tilt_deg = 20.0;
                 c.view.max_tilt_deg = 40.0;
                 c.view.distance_mm = (1200.0, 2200.0);
             }

@@ -33,6 +33,10 @@ pub struct ViewConfig {
     pub distance_mm: (f64, f64),
     /// Largest tilt of the optical axis away from straight down, degrees.
     pub max_tilt_deg: f64,
+    /// Smallest tilt of the optical axis away from straight down, degrees (0 by default; the
+    /// tilt is drawn uniformly between the two).
+    #[serde(default)]
+    pub min_tilt_deg: f64,
     /// Largest fraction of the rim allowed outside the image; views beyond it are not used.
     pub max_rim_outside_fraction: f64,
     /// Largest offset of the aim point from the rim centre, as a fraction of the half-diagonal
@@ -47,6 +51,7 @@ impl Default for ViewConfig {
         Self {
             distance_mm: (700.0, 1800.0),
             max_tilt_deg: 40.0,
+            min_tilt_deg: 0.0,
             max_rim_outside_fraction: 0.15,
             max_aim_offset_fraction: 0.6,
             attempts: 16,
@@ -128,8 +133,9 @@ pub fn sample_camera(
         } else {
             fit
         };
+        let lo = cfg.min_tilt_deg.clamp(0.0, cfg.max_tilt_deg.max(0.0));
         let tilt = rng
-            .random_range(0.0..cfg.max_tilt_deg.max(1e-6))
+            .random_range(lo..cfg.max_tilt_deg.max(lo + 1e-6))
             .to_radians();
         let az = rng.random_range(0.0..std::f64::consts::TAU);
         let off_r = cfg.max_aim_offset_fraction * half_diag * rng.random::<f64>().sqrt();

@@ -616,3 +616,45 @@ fn rows_in_parallel_give_the_serial_scan() {
         .unwrap();
     assert_eq!(serial, parallel);
 }
+
+/// A minimum tilt keeps every sampled camera's optical axis between the two tilts from the
+/// vertical (the angle between the camera axis and an upright bin's axis).
+#[test]
+fn camera_tilt_stays_between_min_and_max() {
+    use bin_synth::render::sample_camera;
+    let mut cfg = small_config(160, 120);
+    cfg.view.min_tilt_deg = 20.0;
+    cfg.view.max_tilt_deg = 40.0;
+    cfg.view.distance_mm = (1200.0, 2200.0);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut tilts = Vec::new();
+    for seed in 0..40 {
+        let scene = bare_scene(seed);
+        if let Some(pose) = sample_camera(&scene, &cfg.intrinsics, &cfg.view, &mut rng) {
+            // The optical axis (camera z) in world coordinates, against straight down.
+            let axis = pose.rotation.inverse() * Vector3::z();
+            tilts.push(
+                axis.dot(&-Vector3::z())
+                    .clamp(-1.0, 1.0)
+                    .acos()
+                    .to_degrees(),
+            );
+        }
+    }
+    assert!(tilts.len() >= 20, "only {} views", tilts.len());
+    for t in &tilts {
+        assert!((19.999..=40.001).contains(t), "tilt {t} deg");
+    }
+    // The default draws from 0: some views are steeper than 20 deg from the vertical's side.
+    cfg.view.min_tilt_deg = 0.0;
+    let low = (0..40)
+        .filter_map(|s| sample_camera(&bare_scene(s), &cfg.intrinsics, &cfg.view, &mut rng))
+        .filter(|p| {
+            (p.rotation.inverse() * Vector3::z()).dot(&-Vector3::z()) > 20f64.to_radians().cos()
+        })
+        .count();
+    assert!(
+        low > 0,
+        "no view within 20 deg of the vertical without a minimum"
+    );
+}
