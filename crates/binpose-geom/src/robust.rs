@@ -959,11 +959,18 @@ fn fit_in_plane(
             continue;
         };
         let other = 1 - ax;
-        let res: Vec<f64> = [g.a, g.b]
+        let q = [g.a, g.b].map(|p| coords(&p, &axes, &rect.centre));
+        let res: Vec<f64> = q
             .iter()
-            .map(|p| coords(p, &axes, &rect.centre)[other].abs() - rect.half[other])
+            .map(|q| q[other].abs() - rect.half[other])
             .collect();
-        if res.iter().all(|r| r.abs() < scale) {
+        // On a side, not on its line: both endpoints on the same side of the centre, and within
+        // the side's extent (the overhang `rect_cost` allows, plus a scale). A segment on the
+        // line of a side but beyond its corner once made a rectangle slid by a whole length
+        // count three inliers.
+        let on_side = q[0][other] * q[1][other] > 0.0
+            && q.iter().all(|q| q[ax].abs() - rect.half[ax] <= 1.5 * scale);
+        if on_side && res.iter().all(|r| r.abs() < scale) {
             inliers.push(g.index);
             inlier_axes[ax] = true;
             for (r, d) in res.iter().zip(g.plane_d) {
