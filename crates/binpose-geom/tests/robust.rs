@@ -279,3 +279,29 @@ proptest! {
         }
     }
 }
+
+/// The network's four segments on a validation scan (`synth_val_0000` view 17, bin 570 x 395 x
+/// 220 mm): the long sides about 35 mm too long. The consensus fit once counted both long
+/// segments as on their sides' lines while the rectangle had slid a whole length along them
+/// (60 cm off, residual 0.9 mm); an inlier must lie within its side's extent.
+#[test]
+fn segments_beyond_the_corners_do_not_slide_the_rectangle() {
+    let s = |a: [f64; 3], b: [f64; 3]| Segment3::new(Point3::from(a), Point3::from(b));
+    let segments = [
+        s([331.79, 15.05, 1237.17], [-1.30, 191.22, 1335.12]),
+        s([336.46, 19.73, 1234.60], [74.10, -526.54, 1268.05]),
+        s([-4.13, 190.65, 1336.55], [-263.23, -350.60, 1368.31]),
+        s([72.19, -522.86, 1267.18], [-258.74, -357.67, 1367.23]),
+    ];
+    let truth = nalgebra::Vector3::new(65.71, -158.55, 1403.29);
+    let dims = binpose_geom::BinDimensions::new(570.0, 395.0, 220.0).unwrap();
+    let fit =
+        robust_pose_with_dimensions(&segments, &[1.0; 4], &dims, &RobustConfig::default()).unwrap();
+    let paper = pose_from_segments(&segments, &[1.0; 4], 220.0).unwrap();
+    let off = (fit.pose.translation_mm - truth).norm();
+    let paper_off = (paper.translation_mm - truth).norm();
+    assert!(
+        off < 40.0,
+        "robust {off:.1} mm off (paper {paper_off:.1} mm)"
+    );
+}
