@@ -767,7 +767,7 @@ fn robust_fit(dets: &Detections, size: &BinSize) -> Result<binpose_geom::RobustF
 }
 
 /// The first top-size guess for the refinement when the user gave none: the robust solver's
-/// rectangle, else the paper pose's corners.
+/// rectangle, else the paper pose's corners (longer side first).
 fn top_guess(
     robust: &Result<binpose_geom::RobustFit>,
     paper: &Result<Pose>,
@@ -777,7 +777,29 @@ fn top_guess(
         return Some(fit.top_size_mm);
     }
     let pose = paper.as_ref().ok()?;
-    top_guess_from_segments(pose, &dets.segments(), &dets.scores)
+    top_guess_from_segments(pose, &dets.segments(), &dets.scores).map(|[x, y]| [x.max(y), x.min(y)])
+}
+
+/// A start for measuring the top: the pose turned a quarter about its z axis when its
+/// segments' extent `[x, y]` (in its own frame) is longer along y, so that its x axis runs
+/// along the longer side as the measurement's guess (`BinDimensions`, length on x) assumes;
+/// with that extent, longer side first. (The paper's procedure takes x along whichever edge
+/// came first: half the time the short one. Measured from such a start with the length laid
+/// across, the posed sides sat hundreds of mm from the rim's.)
+fn long_side_on_x(pose: Pose, extent: Option<[f64; 2]>) -> (Pose, Option<[f64; 2]>) {
+    match extent {
+        Some([x, y]) if y > x => {
+            let quarter = nalgebra::Rotation3::from_axis_angle(
+                &nalgebra::Vector3::z_axis(),
+                std::f64::consts::FRAC_PI_2,
+            );
+            (
+                Pose::new(pose.rotation * quarter, pose.translation_mm),
+                Some([y, x]),
+            )
+        }
+        e => (pose, e),
+    }
 }
 
 /// Refines the robust and the paper's poses against the scan and keeps the better fit; with
@@ -786,14 +808,17 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     let robust = robust_fit(dets, size);
     let paper = pose_from_segments(&dets.segments(), &dets.scores, size.height_mm)
         .map_err(anyhow::Error::from);
-    let mut starts: Vec<Pose> = Vec::new();
+    // Each start with the top's extent in its own frame, long side on x (the robust
+    // rectangle's by construction).
+    let mut guessed: Vec<(Pose, Option<[f64; 2]>)> = Vec::new();
     if let Ok(fit) = &robust {
-        starts.push(fit.pose);
+        guessed.push((fit.pose, Some(fit.top_size_mm)));
     }
     if let Ok(p) = &paper {
-        starts.push(*p);
+        let extent = top_guess_from_segments(p, &dets.segments(), &dets.scores);
+        guessed.push(long_side_on_x(*p, extent));
     }
-    if starts.is_empty() {
+    if guessed.is_empty() {
         bail!(
             "no starting pose: {}",
             robust
@@ -801,6 +826,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                 .map_or("no segments".to_string(), |e| e.to_string())
         );
     }
+    let starts: Vec<Pose> = guessed.iter().map(|g| g.0).collect();
     let cfg = RefineConfig::default();
     // With a top given: refine with it; a weak fit may mean the sizes are a tape measure's
     // (a few mm off), so then the top is also measured on the scan from the given one, and
@@ -811,8 +837,15 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             match refine_known_size(cloud, starts.clone(), &bin, &cfg) {
                 Ok(g) if !cfg.is_weak(&g.fit) => (g, t, TopSource::Given),
                 given => {
-                    let first = given.as_ref().ok().map(|g| g.pose);
-                    match (given, refine_measured(cloud, &starts, first, &bin, &cfg)) {
+                    let from: Vec<(Pose, BinDimensions)> = given
+                        .as_ref()
+                        .ok()
+                        .map(|g| g.pose)
+                        .into_iter()
+                        .chain(starts.iter().copied())
+                        .map(|p| (p, bin))
+                        .collect();
+                    match (given, refine_measured(cloud, &from, &starts, &cfg)) {
                         (Ok(g), Ok(m)) if m.0.fit.score <= g.fit.score => (g, t, TopSource::Given),
                         (Ok(g), Err(_)) => (g, t, TopSource::Given),
                         (_, Ok(m)) => m,
@@ -825,8 +858,14 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             let Some(g) = top_guess(&robust, &paper, dets) else {
                 bail!("the bin's top size is unknown and the segments give no estimate of it");
             };
-            let guess = BinDimensions::new(g[0], g[1], size.height_mm)?;
-            refine_measured(cloud, &starts, None, &guess, &cfg)?
+            let from = guessed
+                .iter()
+                .map(|(p, e)| {
+                    let [l, w] = e.unwrap_or(g);
+                    Ok((*p, BinDimensions::new(l, w, size.height_mm)?))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            refine_measured(cloud, &from, &starts, &cfg)?
         }
     };
     // (A start measured on the scan is already fitted: not improving it is no news.)
@@ -851,17 +890,16 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     })
 }
 
-/// The top measured on the scan from `guess` (from `first`, if given, and the starts), then
-/// the pose refined with the measured top: the refinement, the top and its source.
+/// The top measured on the scan from each of `from` (a start and its guessed bin, length on
+/// the start's x), then the pose refined with the best measured top from it and `starts`:
+/// the refinement, the top and its source.
 fn refine_measured(
     cloud: &StructuredCloud,
+    from: &[(Pose, BinDimensions)],
     starts: &[Pose],
-    first: Option<Pose>,
-    guess: &BinDimensions,
     cfg: &RefineConfig,
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
-    let from: Vec<Pose> = first.into_iter().chain(starts.iter().copied()).collect();
-    let free = refine_free_size(cloud, &from, guess, cfg)?;
+    let free = refine_free_size(cloud, from, cfg)?;
     let bin = free.bin;
     let again: Vec<Pose> = std::iter::once(free.refinement.pose)
         .chain(starts.iter().copied())
@@ -876,19 +914,18 @@ fn refine_measured(
     ))
 }
 
-/// Height only: the pose and the top refined together from each start (no wide search; a
-/// score under a wrong top says little, so each start gets its own size estimate), the best
-/// final fit wins. No quarter turns: the measurement finds the long side wherever it lies.
+/// Height only: the pose and the top refined together from each start and its guess (no wide
+/// search; a score under a wrong top says little, so each start gets its own size estimate),
+/// the best final fit wins.
 fn refine_free_size(
     cloud: &StructuredCloud,
-    starts: &[Pose],
-    guess: &BinDimensions,
+    from: &[(Pose, BinDimensions)],
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
     // (The free-size rounds never search around weak fits.)
-    let runs: Vec<_> = starts
+    let runs: Vec<_> = from
         .par_iter()
-        .map(|s| refine_pose_free_size(cloud.points(), cloud.width(), s, guess, cfg))
+        .map(|(s, guess)| refine_pose_free_size(cloud.points(), cloud.width(), s, guess, cfg))
         .collect();
     let mut last_err = None;
     let mut best: Option<binpose_geom::topsize::FreeSizeRefinement> = None;
@@ -1035,4 +1072,31 @@ pub fn rim_residual_mm(pose: &Pose, segments: &[Segment3], size: &BinSize) -> f6
         return f64::NAN;
     }
     (sum / n as f64).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A start whose segments run longer along its y axis is turned a quarter, so the
+    /// measurement's guess (length on x) lies along the segments' longer side; a start already
+    /// long on x is kept.
+    #[test]
+    fn measurement_starts_put_the_long_side_on_x() {
+        let pose = Pose::new(
+            nalgebra::Rotation3::identity(),
+            nalgebra::Vector3::new(1.0, 2.0, 900.0),
+        );
+        let (turned, e) = long_side_on_x(pose, Some([300.0, 500.0]));
+        assert_eq!(e, Some([500.0, 300.0]));
+        let x = turned.rotation * nalgebra::Vector3::x();
+        assert!(
+            (x - nalgebra::Vector3::y()).norm() < 1e-12,
+            "x now along the old y: {x:?}"
+        );
+        assert_eq!(turned.translation_mm, pose.translation_mm);
+        let (kept, e) = long_side_on_x(pose, Some([500.0, 300.0]));
+        assert_eq!((kept, e), (pose, Some([500.0, 300.0])));
+        assert_eq!(long_side_on_x(pose, None), (pose, None));
+    }
 }
