@@ -865,7 +865,18 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                     Ok((*p, BinDimensions::new(l, w, size.height_mm)?))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            refine_measured(cloud, &from, &starts, &cfg)?
+            match refine_measured(cloud, &from, &starts, &cfg) {
+                Ok(m) => m,
+                // No rim near any start (the measurement does not search): the guessed top
+                // with the quarter turns and the wide search of weak fits finds one first.
+                Err(e) => {
+                    let bin = BinDimensions::new(g[0], g[1], size.height_mm)?;
+                    let Ok(found) = refine_known_size(cloud, starts.clone(), &bin, &cfg) else {
+                        return Err(e);
+                    };
+                    refine_measured(cloud, &[(found.pose, bin)], &starts, &cfg)?
+                }
+            }
         }
     };
     // (A start measured on the scan is already fitted: not improving it is no news.)
