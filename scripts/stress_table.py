@@ -6,7 +6,8 @@ Usage: scripts/stress_table.py target/stress [NAME ...]
 Reads target/stress/NAME/csv/scans.csv for each set (default: every set there) and prints one
 Markdown row per set and method: e_TE and e_RE mean / median / max over the scans with a pose,
 failures (no pose), flagged (poses marked unreliable; '-' for methods that are not scored), and
-the unflagged poses off by more than 5 cm or 5 deg. Standard library only.
+the unflagged poses off by more than 5 cm or 5 deg, the share of reliable poses within 1 cm and
+1 deg, and how many of the poses off by more than 5 cm or 5 deg are flagged. Standard library only.
 """
 import csv
 import statistics
@@ -27,8 +28,9 @@ def main():
     root = Path(sys.argv[1] if len(sys.argv) > 1 else "target/stress")
     names = sys.argv[2:] or [n for n in ORDER if (root / n / "csv" / "scans.csv").exists()]
     print("| condition | solver | e_TE mean / median / max (cm) | e_RE mean / median / max (deg) "
-          "| failures | flagged | unflagged > 5 cm or 5 deg |")
-    print("|---|---|---|---|---:|---:|---:|")
+          "| failures | flagged | unflagged > 5 cm or 5 deg | reliable within 1 cm, 1 deg "
+          "| > 5 cm or 5 deg flagged |")
+    print("|---|---|---|---|---:|---:|---:|---:|---:|")
     for name in names:
         rows = list(csv.DictReader(open(root / name / "csv" / "scans.csv", newline="")))
         for method in METHODS:
@@ -49,8 +51,17 @@ def main():
                 if scored
                 else "-"
             )
+            rates = ["-", "-"]
+            if scored:
+                near = lambda r: float(r["e_te_cm"]) <= 1 and float(r["e_re_deg"]) <= 1
+                far = [r for r in ok if float(r["e_te_cm"]) > 5 or float(r["e_re_deg"]) > 5]
+                rel = [r for r in ok if r["reliable"] == "true"]
+                if rel:
+                    rates[0] = f"{100 * sum(map(near, rel)) / len(rel):.0f}% of {len(rel)}"
+                rates[1] = (f"{sum(r['reliable'] == 'false' for r in far)} of {len(far)}"
+                            if far else "none")
             print(f"| {name} | {method} | {fmt(te)} | {fmt(re_)} | {len(mine) - len(ok)} "
-                  f"| {flagged} | {gross} |")
+                  f"| {flagged} | {gross} | {rates[0]} | {rates[1]} |")
 
 
 if __name__ == "__main__":
