@@ -197,7 +197,9 @@ fn matrix(py: Python<'_>, m: [[f64; 4]; 4]) -> Bound<'_, PyArray2<f64>> {
 /// `Estimator()` loads the model shipped with binpose (built into the package);
 /// `Estimator("path/to/model")` a bundle made by `cargo xtask train` (a folder with
 /// `model.json` and `model.safetensors`, or one of those files). Raises `OSError` when the
-/// model cannot be loaded.
+/// model cannot be loaded. `flip_views` (1, 2 or 4; default: the model card's, 4 for the
+/// shipped model) is how many views of each scan the network reads (the scan, mirrored
+/// left-right, top-bottom, both), their segments averaged; `ValueError` for another number.
 ///
 /// One estimator may be used from several threads: the network runs one scan at a time,
 /// the solvers in parallel (for parallel networks, one estimator per thread).
@@ -210,13 +212,21 @@ struct Estimator {
 #[pymethods]
 impl Estimator {
     #[new]
-    #[pyo3(signature = (model = None))]
-    fn new(py: Python<'_>, model: Option<PathBuf>) -> PyResult<Self> {
+    #[pyo3(signature = (model = None, flip_views = None))]
+    fn new(py: Python<'_>, model: Option<PathBuf>, flip_views: Option<u8>) -> PyResult<Self> {
+        if let Some(v) = flip_views {
+            pipeline::check_flip_views(v).map_err(|e| PyValueError::new_err(message(&e)))?;
+        }
         let loaded = py.detach(|| match &model {
             Some(path) => pipeline::Estimator::load(path),
             None => pipeline::Estimator::shipped(),
         });
-        let inner = loaded.map_err(|e| PyOSError::new_err(message(&e)))?;
+        let mut inner = loaded.map_err(|e| PyOSError::new_err(message(&e)))?;
+        if let Some(v) = flip_views {
+            inner
+                .set_flip_views(v)
+                .map_err(|e| PyValueError::new_err(message(&e)))?;
+        }
         Ok(Self {
             inner: Mutex::new(inner),
             model: model.map(|p| p.display().to_string()),

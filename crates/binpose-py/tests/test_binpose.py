@@ -11,11 +11,13 @@ import pytest
 import binpose
 
 
-def cli_predict(cli, tmp_path, scan, height, top=None, solver="refined"):
+def cli_predict(cli, tmp_path, scan, height, top=None, solver="refined", flip_views=None):
     out = tmp_path / "p.json"
     args = [cli, "predict", str(scan), "--bin-height", repr(height), "--solver", solver]
     if top is not None:
         args += ["--bin-top", repr(top[0]), repr(top[1])]
+    if flip_views is not None:
+        args += ["--flip-views", str(flip_views)]
     args += ["--json", str(out)]
     subprocess.run(args, check=True, capture_output=True)
     d = json.loads(out.read_text())
@@ -94,6 +96,20 @@ def test_paper_and_robust_solvers_equal_cli(cli, tmp_path, scans, est):
         want = cli_predict(cli, tmp_path, s["path"], s["bin_height"], s["bin_top"], solver)
         got = est.predict(xyz, s["bin_height"], bin_top=s["bin_top"], solver=solver).to_dict()
         assert_same(got, want)
+
+
+def test_flip_views_equal_the_cli_and_bad_counts_raise(cli, tmp_path, scans):
+    s = scans[0]
+    xyz = binpose.read_scan(s["path"])
+    one = binpose.Estimator(flip_views=1)
+    want = cli_predict(cli, tmp_path, s["path"], s["bin_height"], s["bin_top"], "paper", 1)
+    got = one.predict(xyz, s["bin_height"], bin_top=s["bin_top"], solver="paper").to_dict()
+    assert_same(got, want)
+    four = binpose.Estimator().predict(xyz, s["bin_height"], bin_top=s["bin_top"], solver="paper")
+    assert four.to_dict()["segments"] != got["segments"], "the shipped card reads 4 views"
+    for bad in (0, 3, 5):
+        with pytest.raises(ValueError, match="1, 2 or 4"):
+            binpose.Estimator(flip_views=bad)
 
 
 def test_layouts_and_dtypes_give_the_same_pose(scans, est):

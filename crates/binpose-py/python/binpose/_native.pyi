@@ -72,9 +72,12 @@ class Prediction:
 
 class Estimator:
     """A trained LeTR 3D model (the shipped one by default). Raises OSError when the model
-    cannot be loaded."""
+    cannot be loaded. flip_views: 1, 2 or 4 views of each scan for the network (default: the
+    model card's, 4 for the shipped model); ValueError for another number."""
 
-    def __init__(self, model: Optional[StrPath] = None) -> None: ...
+    def __init__(
+        self, model: Optional[StrPath] = None, flip_views: Optional[int] = None
+    ) -> None: ...
     @property
     def model(self) -> Optional[str]:
         """The model path given, None for the shipped model."""
