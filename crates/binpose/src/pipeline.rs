@@ -915,7 +915,16 @@ fn refine_measured(
     let again: Vec<Pose> = std::iter::once(free.refinement.pose)
         .chain(starts.iter().copied())
         .collect();
-    let r = refine_known_size(cloud, again, &bin, cfg)?;
+    // With one axis kept at the segments' guess (a side out of view), the top is too long or
+    // short along it, and a quarter-turned start can outscore the measured orientation (on
+    // validation scans whose frame cut a side): the measured one and the starts as they are.
+    let m = free.top.measured;
+    let turns = if m[0] && m[1] {
+        QuarterTurns::Tried
+    } else {
+        QuarterTurns::Not
+    };
+    let r = refine_known_size_with(cloud, again, &bin, cfg, turns)?;
     Ok((
         r,
         [bin.length_mm, bin.width_mm],
@@ -985,7 +994,28 @@ fn refine_known_size(
     bin: &BinDimensions,
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::refine::Refinement> {
-    let starts = with_quarter_turns(&starts);
+    refine_known_size_with(cloud, starts, bin, cfg, QuarterTurns::Tried)
+}
+
+/// Whether [`refine_known_size_with`] also refines each start turned 90 degrees.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum QuarterTurns {
+    Tried,
+    Not,
+}
+
+/// [`refine_known_size`], with or without the quarter-turned starts.
+fn refine_known_size_with(
+    cloud: &StructuredCloud,
+    starts: Vec<Pose>,
+    bin: &BinDimensions,
+    cfg: &RefineConfig,
+    turns: QuarterTurns,
+) -> Result<binpose_geom::refine::Refinement> {
+    let starts = match turns {
+        QuarterTurns::Tried => with_quarter_turns(&starts),
+        QuarterTurns::Not => starts,
+    };
     // Pass 1: every start refined without the wide search of weak fits. Pass 2, only when the
     // best of those is weak: the full refinement (with the wide search) of each start in turn,
     // the given ones first, until one fits well. Most scans stop after pass 1, which keeps the
