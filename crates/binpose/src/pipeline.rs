@@ -387,12 +387,17 @@ impl Estimator {
     }
 }
 
+/// One query's segment `[x1, y1, z1, x2, y2, z2]` with its line probability.
+pub type ScoredSegment = ([f64; 6], f64);
+
 /// Reads a number of flip views (`--flip-views`): 1, 2 or 4.
 pub fn parse_flip_views(s: &str) -> std::result::Result<u8, String> {
-    match s.trim().parse::<u8>() {
-        Ok(v @ (1 | 2 | 4)) => Ok(v),
-        _ => Err(format!("the flip views are 1, 2 or 4, got {s:?}")),
-    }
+    let v = s
+        .trim()
+        .parse::<u8>()
+        .map_err(|_| format!("the flip views are 1, 2 or 4, got {s:?}"))?;
+    check_flip_views(v).map_err(|e| e.to_string())?;
+    Ok(v)
 }
 
 /// Refuses a number of flip views other than 1, 2 or 4.
@@ -461,7 +466,7 @@ pub fn flip_segment(s: &[f64; 6], view: u8) -> [f64; 6] {
 /// every segment of view 0 is matched to one segment of each other view (greedily, smallest
 /// endpoint distance first, either endpoint order), the endpoints averaged in view 0's order
 /// and the scores averaged. Returns view 0's segments so fused, best score first.
-pub fn fuse_views(views: &[Vec<([f64; 6], f64)>]) -> Vec<([f64; 6], f64)> {
+pub fn fuse_views(views: &[Vec<ScoredSegment>]) -> Vec<ScoredSegment> {
     let Some(first) = views.first() else {
         return Vec::new();
     };
@@ -491,7 +496,7 @@ pub fn fuse_views(views: &[Vec<([f64; 6], f64)>]) -> Vec<([f64; 6], f64)> {
             sums[i].2 += 1.0;
         }
     }
-    let mut fused: Vec<([f64; 6], f64)> = sums
+    let mut fused: Vec<ScoredSegment> = sums
         .into_iter()
         .map(|(s, p, n)| (s.map(|v| v / n), p / n))
         .collect();
@@ -524,41 +529,58 @@ pub fn detections_from_flipped_inputs(
     normalization: &Normalization,
     views: u8,
 ) -> Result<Detections> {
-    let batch = flipped_batch(x, views)?;
-    let out = detector.infer(&batch)?;
+    let out = detector.infer(&flipped_batch(x, views)?)?;
+    let per_view: Vec<Vec<ScoredSegment>> = query_outputs(&out)?
+        .into_iter()
+        .zip(0u8..)
+        .map(|(dets, v)| {
+            dets.into_iter()
+                .map(|(s, p)| (flip_segment(&s, v), p))
+                .collect()
+        })
+        .collect();
+    finish_detections(fuse_views(&per_view), normalization)
+}
+
+/// Each batch element's queries as `(normalised segment, line probability)`.
+fn query_outputs(out: &linedet3d::LetrOutput) -> Result<Vec<Vec<ScoredSegment>>> {
     let probs: Vec<Vec<Vec<f32>>> = candle_nn::ops::softmax(&out.pred_logits, 2)?.to_vec3()?;
     let lines: Vec<Vec<Vec<f32>>> = out.pred_lines.to_vec3()?;
-    let per_view: Vec<Vec<([f64; 6], f64)>> = lines
+    Ok(lines
         .iter()
         .zip(&probs)
-        .enumerate()
-        .map(|(v, (lv, pv))| {
+        .map(|(lv, pv)| {
             lv.iter()
                 .zip(pv)
                 .map(|(l, p)| {
                     let s: [f64; 6] =
                         std::array::from_fn(|k| l.get(k).copied().unwrap_or(f32::NAN) as f64);
-                    (
-                        flip_segment(&s, v as u8),
-                        p.first().copied().unwrap_or(0.0) as f64,
-                    )
+                    (s, p.first().copied().unwrap_or(0.0) as f64)
                 })
                 .collect()
         })
-        .collect();
-    let fused = fuse_views(&per_view);
-    if fused
+        .collect())
+}
+
+/// Normalised `(segment, score)` pairs as [`Detections`] in mm, best score first; non-finite
+/// outputs are an error.
+fn finish_detections(
+    mut dets: Vec<ScoredSegment>,
+    normalization: &Normalization,
+) -> Result<Detections> {
+    if dets
         .iter()
         .any(|(s, p)| !p.is_finite() || s.iter().any(|v| !v.is_finite()))
     {
         bail!("the network produced non-finite outputs");
     }
+    dets.sort_by(|a, b| b.1.total_cmp(&a.1));
     Ok(Detections {
-        segments_mm: fused
+        segments_mm: dets
             .iter()
             .map(|(s, _)| normalization.denormalize_segment(s))
             .collect(),
-        scores: fused.iter().map(|d| d.1).collect(),
+        scores: dets.iter().map(|d| d.1).collect(),
     })
 }
 
@@ -590,34 +612,8 @@ pub fn detections_from_input(
     normalization: &Normalization,
 ) -> Result<Detections> {
     let out = detector.infer(x)?;
-    let probs = candle_nn::ops::softmax(&out.pred_logits, 2)?;
-    let probs: Vec<Vec<f32>> = probs.squeeze(0)?.to_vec2()?;
-    let lines: Vec<Vec<f32>> = out.pred_lines.squeeze(0)?.to_vec2()?;
-    let mut dets: Vec<([f64; 6], f64)> = lines
-        .iter()
-        .zip(&probs)
-        .map(|(l, p)| {
-            let mut s = [0f64; 6];
-            for (k, v) in s.iter_mut().enumerate() {
-                *v = l.get(k).copied().unwrap_or(f32::NAN) as f64;
-            }
-            (
-                normalization.denormalize_segment(&s),
-                p.first().copied().unwrap_or(0.0) as f64,
-            )
-        })
-        .collect();
-    if dets
-        .iter()
-        .any(|(s, p)| !p.is_finite() || s.iter().any(|v| !v.is_finite()))
-    {
-        bail!("the network produced non-finite outputs");
-    }
-    dets.sort_by(|a, b| b.1.total_cmp(&a.1));
-    Ok(Detections {
-        segments_mm: dets.iter().map(|d| d.0).collect(),
-        scores: dets.iter().map(|d| d.1).collect(),
-    })
+    let first = query_outputs(&out)?.into_iter().next().unwrap_or_default();
+    finish_detections(first, normalization)
 }
 
 /// Fewest valid points in front of the camera (z > 0) a scan needs for a pose: fewer cannot
@@ -766,20 +762,6 @@ fn robust_fit(dets: &Detections, size: &BinSize) -> Result<binpose_geom::RobustF
     )?)
 }
 
-/// The first top-size guess for the refinement when the user gave none: the robust solver's
-/// rectangle, else the paper pose's corners (longer side first).
-fn top_guess(
-    robust: &Result<binpose_geom::RobustFit>,
-    paper: &Result<Pose>,
-    dets: &Detections,
-) -> Option<[f64; 2]> {
-    if let Ok(fit) = robust {
-        return Some(fit.top_size_mm);
-    }
-    let pose = paper.as_ref().ok()?;
-    top_guess_from_segments(pose, &dets.segments(), &dets.scores).map(|[x, y]| [x.max(y), x.min(y)])
-}
-
 /// A start for measuring the top: the pose turned a quarter about its z axis when its
 /// segments' extent `[x, y]` (in its own frame) is longer along y, so that its x axis runs
 /// along the longer side as the measurement's guess (`BinDimensions`, length on x) assumes;
@@ -788,18 +770,18 @@ fn top_guess(
 /// across, the posed sides sat hundreds of mm from the rim's.)
 fn long_side_on_x(pose: Pose, extent: Option<[f64; 2]>) -> (Pose, Option<[f64; 2]>) {
     match extent {
-        Some([x, y]) if y > x => {
-            let quarter = nalgebra::Rotation3::from_axis_angle(
-                &nalgebra::Vector3::z_axis(),
-                std::f64::consts::FRAC_PI_2,
-            );
-            (
-                Pose::new(pose.rotation * quarter, pose.translation_mm),
-                Some([y, x]),
-            )
-        }
+        Some([x, y]) if y > x => (quarter_turned(&pose), Some([y, x])),
         e => (pose, e),
     }
+}
+
+/// `pose` turned 90 degrees about the bin's z axis (length and width swap places).
+fn quarter_turned(pose: &Pose) -> Pose {
+    let quarter = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Vector3::z_axis(),
+        std::f64::consts::FRAC_PI_2,
+    );
+    Pose::new(pose.rotation * quarter, pose.translation_mm)
 }
 
 /// Refines the robust and the paper's poses against the scan and keeps the better fit; with
@@ -855,7 +837,9 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             }
         }
         None => {
-            let Some(g) = top_guess(&robust, &paper, dets) else {
+            // The first guess: the robust rectangle's, else the paper pose's extent (each
+            // longer side first).
+            let Some(g) = guessed.iter().find_map(|(_, e)| *e) else {
                 bail!("the bin's top size is unknown and the segments give no estimate of it");
             };
             let from = guessed
@@ -974,16 +958,8 @@ fn refine_free_size(
 /// side assignment is the commonest gross error of a weak detector, and the fit to the scan
 /// decides.
 fn with_quarter_turns(starts: &[Pose]) -> Vec<Pose> {
-    let quarter = nalgebra::Rotation3::from_axis_angle(
-        &nalgebra::Vector3::z_axis(),
-        std::f64::consts::FRAC_PI_2,
-    );
     let mut out = starts.to_vec();
-    out.extend(
-        starts
-            .iter()
-            .map(|p| Pose::new(p.rotation * quarter, p.translation_mm)),
-    );
+    out.extend(starts.iter().map(quarter_turned));
     out
 }
 

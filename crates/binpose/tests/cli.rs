@@ -15,6 +15,17 @@ fn run(args: &[&str]) -> Output {
     bin().args(args).output().expect("binpose runs")
 }
 
+/// A command that must succeed (its stderr in the failure message).
+fn run_ok(args: &[&str]) -> Output {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// A failed command: non-zero exit, exactly one line on stderr that mentions `needle`, no panic.
 fn assert_one_line_error(out: &Output, needle: &str) {
     assert!(!out.status.success(), "expected failure");
@@ -27,12 +38,7 @@ fn assert_one_line_error(out: &Output, needle: &str) {
 #[test]
 fn info_json_has_exactly_the_documented_keys() {
     let scan = repo().join("fixtures/bin-cloud/opencv_f32_zip.exr");
-    let out = run(&["info", scan.to_str().unwrap(), "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = run_ok(&["info", scan.to_str().unwrap(), "--json"]);
     let stdout = String::from_utf8(out.stdout).unwrap();
     assert_eq!(stdout.trim().lines().count(), 1);
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
@@ -115,18 +121,13 @@ fn pose_from_lines_solves_good_cases_and_reports_bad_ones() {
     let dir = tempfile::tempdir().unwrap();
     let out_path = dir.path().join("poses.json");
     let input = repo().join("fixtures/examples/cases.json");
-    let out = run(&[
+    run_ok(&[
         "pose-from-lines",
         "--input",
         input.to_str().unwrap(),
         "--output",
         out_path.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let poses: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out_path).unwrap()).unwrap();
     let expected: serde_json::Value = serde_json::from_str(
@@ -170,7 +171,7 @@ fn detect_raw_reproduces_pytorch_outputs_from_a_pth() {
     let dir = tempfile::tempdir().unwrap();
     let fx = repo().join("fixtures/linedet3d");
     let out_path = dir.path().join("out.safetensors");
-    let out = run(&[
+    run_ok(&[
         "detect-raw",
         "--weights",
         fx.join("tiny_zip.pth").to_str().unwrap(),
@@ -183,11 +184,6 @@ fn detect_raw_reproduces_pytorch_outputs_from_a_pth() {
         "--output",
         out_path.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let dev = candle_core::Device::Cpu;
     let got = candle_core::safetensors::load(&out_path, &dev).unwrap();
     let want = candle_core::safetensors::load(fx.join("tiny_io.safetensors"), &dev).unwrap();
@@ -265,7 +261,7 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
     let h = info["bin_height_mm"].as_f64().unwrap().to_string();
     let l = info["bin_top_mm"][0].as_f64().unwrap().to_string();
     let w = info["bin_top_mm"][1].as_f64().unwrap().to_string();
-    let out = run(&[
+    let out = run_ok(&[
         "predict",
         scan.to_str().unwrap(),
         "--bin-height",
@@ -280,11 +276,6 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
         "--ply",
         ply.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         stdout.contains("quaternion_wxyz") && stdout.contains("solver refined"),
@@ -324,7 +315,7 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
         let json2 = dir.path().join(format!("height_only_{k}.json"));
         let height = format!("{}", entry["bin_height_mm"].as_f64().unwrap());
         let path = scans.join(entry["scan"].as_str().unwrap());
-        let out = run(&[
+        run_ok(&[
             "predict",
             path.to_str().unwrap(),
             "--bin-height",
@@ -332,11 +323,6 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
             "--json",
             json2.to_str().unwrap(),
         ]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
         assert_eq!(v["top_source"]["kind"], "scan", "{v}");

@@ -44,6 +44,15 @@ fn write_bundle(dir: &Path, cfg: &LetrConfig) {
     card.write(&dir.join("model.json")).unwrap();
 }
 
+/// An estimator over a freshly written tiny untrained bundle ([`tiny_config`]); the folder
+/// lives as long as the returned guard.
+fn tiny_estimator() -> (tempfile::TempDir, Estimator) {
+    let dir = tempfile::tempdir().unwrap();
+    write_bundle(dir.path(), &tiny_config());
+    let est = Estimator::load(dir.path()).unwrap();
+    (dir, est)
+}
+
 /// A tilted plane of points in front of the camera, 160 x 120.
 fn plane_cloud() -> StructuredCloud {
     let (w, h) = (160usize, 120usize);
@@ -63,10 +72,8 @@ fn plane_cloud() -> StructuredCloud {
 
 #[test]
 fn untrained_bundle_runs_end_to_end() {
-    let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_config();
-    write_bundle(dir.path(), &cfg);
-    let mut est = Estimator::load(dir.path()).unwrap();
+    let (dir, mut est) = tiny_estimator();
     let cloud = plane_cloud();
     let (x, norm) = est.input_tensor(&cloud).unwrap();
     assert_eq!(
@@ -129,9 +136,7 @@ fn untrained_bundle_runs_end_to_end() {
 
 #[test]
 fn empty_scan_is_an_error() {
-    let dir = tempfile::tempdir().unwrap();
-    write_bundle(dir.path(), &tiny_config());
-    let mut est = Estimator::load(dir.path()).unwrap();
+    let (_dir, mut est) = tiny_estimator();
     let err = est.detect(&StructuredCloud::zeros(40, 30)).unwrap_err();
     assert!(format!("{err:#}").contains("no valid points"));
 }
@@ -286,10 +291,7 @@ fn zoom_box_frames_the_points_near_the_segments() {
 /// The zoom pass runs the network a second time on a crop and still gives segments in mm.
 #[test]
 fn zoom_pass_runs_on_the_crop() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_config();
-    write_bundle(dir.path(), &cfg);
-    let mut est = Estimator::load(dir.path()).unwrap();
+    let (_dir, mut est) = tiny_estimator();
     assert!(!est.zoom(), "the card's default is off");
     let cloud = plane_cloud();
     let single = est.detect(&cloud).unwrap();
@@ -534,10 +536,7 @@ fn fuse_views_averages_matched_segments() {
 /// of views other than 1, 2 or 4 is refused.
 #[test]
 fn flip_views_run_and_bad_counts_are_refused() {
-    let dir = tempfile::tempdir().unwrap();
-    let cfg = tiny_config();
-    write_bundle(dir.path(), &cfg);
-    let mut est = Estimator::load(dir.path()).unwrap();
+    let (dir, mut est) = tiny_estimator();
     assert_eq!(est.flip_views(), 1, "the card's default");
     let cloud = plane_cloud();
     let single = est.detect(&cloud).unwrap();
