@@ -37,6 +37,10 @@ pub struct CompareArgs {
     /// Folder of the per-scan CSV (default: target/compare/SPLIT).
     #[arg(long)]
     pub csv_dir: Option<PathBuf>,
+    /// Where the network runs: cpu, cuda or cuda:N (CUDA: a build with `--features cuda`,
+    /// docs/gpu.md). The solvers and baselines run on the CPU.
+    #[arg(long, default_value = "cpu", value_parser = linedet3d::device::DeviceSpec::parse_arg)]
+    pub device: linedet3d::device::DeviceSpec,
 }
 
 /// A row of the table: a run with what the table says about it.
@@ -74,7 +78,8 @@ pub fn run(args: CompareArgs) -> Result<()> {
     let (cnn_dir, cnn) = crate::methods::load_cnn(args.cnn_model.as_deref())?;
 
     let solvers = [SolverKind::Paper, SolverKind::Robust, SolverKind::Refined];
-    let (_, letr) = crate::methods::letr_runs(&letr_model, &dataset, split, &solvers)?;
+    let (_, letr) =
+        crate::methods::letr_runs(&letr_model, &args.device.open()?, &dataset, split, &solvers)?;
     let cnn_runs = crate::methods::cnn_runs(&cnn, &dataset, split, true);
     let classic = crate::methods::classic_runs(&dataset, split, true);
 

@@ -94,6 +94,10 @@ pub struct EvalArgs {
     /// With `--size nominal`: how far off length and width are (mm).
     #[arg(long, default_value_t = 10.0)]
     pub size_error_mm: f64,
+    /// Where the network runs: cpu, cuda or cuda:N (CUDA: a build with `--features cuda`,
+    /// docs/gpu.md). The solvers and baselines run on the CPU.
+    #[arg(long, default_value = "cpu", value_parser = linedet3d::device::DeviceSpec::parse_arg)]
+    pub device: linedet3d::device::DeviceSpec,
 }
 
 /// What the solvers are told of the bin's size.
@@ -171,7 +175,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         return run_baseline(&args, &dataset, split, &json);
     }
     let model_path = args.model.clone().unwrap_or_else(default_model_dir);
-    let mut est = Estimator::load(&model_path)?;
+    let mut est = Estimator::load_on(&model_path, &args.device.open()?)?;
     if let Some(p) = args.passes {
         est.set_zoom(p == 2);
     }

@@ -54,11 +54,12 @@ fn report_failure(bar: &ProgressBar, scene: &str, scan: &str, outcome: &SolverOu
 /// (for the pictures) and one run per solver, named `letr3d-SOLVER`.
 pub fn letr_runs(
     model: &Path,
+    device: &candle_core::Device,
     dataset: &Dataset,
     split: Split,
     solvers: &[SolverKind],
 ) -> Result<(Vec<ScanResult>, Vec<MethodRun>)> {
-    let mut est = Estimator::load(model)?;
+    let mut est = Estimator::load_on(model, device)?;
     let bar = progress_bar(dataset.len(split), "letr3d");
     let results = evaluate(&mut est, dataset, split, solvers, |r| {
         bar.inc(1);

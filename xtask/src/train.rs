@@ -78,6 +78,11 @@ pub struct TrainArgs {
     /// tensor whose name and shape match is taken.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// Where LeTR 3D trains: cpu, cuda or cuda:N (CUDA: a build with `--features cuda`,
+    /// docs/gpu.md; the data pipeline and the matching stay on the CPU). The CNN baseline
+    /// trains on the CPU.
+    #[arg(long, default_value = "cpu", value_parser = linedet3d::device::DeviceSpec::parse_arg)]
+    pub device: linedet3d::device::DeviceSpec,
     /// A dataset in the published layout to train on (its train split).
     #[arg(long, requires = "lines_dir")]
     pub dataset: Option<PathBuf>,
@@ -173,6 +178,8 @@ struct Hooks {
     epoch_in_run: usize,
     width: usize,
     height: usize,
+    /// Where the network runs (the validation inputs go there).
+    device: Device,
 }
 
 impl TrainHooks for Hooks {
@@ -242,7 +249,7 @@ impl Hooks {
                     self.width,
                     self.height,
                     &mut scratch,
-                    &Device::Cpu,
+                    &self.device,
                 )
                 .and_then(|(x, norm)| detections_from_input(detector, &x, &norm))
                 .and_then(|d| solve(&d, &v.size, solver, &v.cloud))
@@ -433,6 +440,13 @@ fn config(args: &TrainArgs) -> Result<TrainConfig> {
 
 /// Runs `cargo xtask train`.
 pub fn run(args: TrainArgs) -> Result<()> {
+    if args.method == Method::Cnn && args.device != linedet3d::device::DeviceSpec::Cpu {
+        bail!(
+            "--device {}: the CNN baseline trains on the CPU only; leave --device out",
+            args.device
+        );
+    }
+    let device = args.device.open()?;
     if args.method == Method::Cnn {
         return crate::train_cnn::run(&args);
     }
@@ -472,8 +486,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         epoch_in_run: 0,
         width: cfg.network.input_width,
         height: cfg.network.input_height,
+        device: device.clone(),
     };
     let mut opts = TrainOptions::new(&out);
+    opts.device = device;
     opts.resume = args.resume;
     opts.init = args.init.clone();
     let start = Instant::now();

@@ -358,7 +358,7 @@ fn write_checkpoint(
         let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
         entries.push((name, t.dims().to_vec(), f32_le(&v)));
     }
-    for p in opt.state().params {
+    for p in opt.state()?.params {
         entries.push((
             format!("{EXP_AVG}{}", p.name),
             p.shape.clone(),
@@ -725,7 +725,7 @@ pub fn train(
             samples_seen,
             train_seconds: total_seconds,
             optimizer_steps: opt
-                .state()
+                .state()?
                 .params
                 .iter()
                 .map(|p| (p.name.clone(), p.step))

@@ -88,7 +88,7 @@ pub fn write_checkpoint(
     for (name, tensor) in varmap_tensors(varmap)? {
         entries.push((name, tensor.dims().to_vec(), f32_bytes(&tensor)?));
     }
-    let state = optimizer.state();
+    let state = optimizer.state()?;
     for p in &state.params {
         entries.push((
             format!("{EXP_AVG}{}", p.name),
@@ -314,7 +314,7 @@ mod tests {
         .unwrap();
         let loss = w.as_tensor().sqr().unwrap().sum_all().unwrap();
         opt.step(&loss.backward().unwrap(), 1.0, None).unwrap();
-        let state = opt.state();
+        let state = opt.state().unwrap();
         let meta = CheckpointMeta {
             format: CHECKPOINT_FORMAT.into(),
             stage_index: 0,

@@ -62,6 +62,10 @@ struct Param {
     offset: usize,
     len: usize,
     step: u64,
+    /// The moments as tensors beside the parameter, for the tensor-op update (any device
+    /// but the CPU): made from the host buffers at the first such update, read back into them
+    /// only by [`AdamW::state`].
+    moments: Option<(Tensor, Tensor)>,
 }
 
 #[derive(Debug, Clone)]
@@ -103,7 +107,8 @@ pub struct StepStats {
     /// Parameters that had a gradient and were updated.
     pub updated: usize,
     /// Of those, the ones updated in place without any allocation (contiguous `f32` on the
-    /// CPU); the others took the host round trip.
+    /// CPU); the others were updated with tensor ops where they are (a GPU: nothing crosses
+    /// to the host).
     pub in_place: usize,
 }
 
@@ -114,6 +119,8 @@ pub struct AdamW {
     groups: Vec<Group>,
     exp_avg: Vec<f32>,
     exp_avg_sq: Vec<f32>,
+    /// Update CPU parameters with the tensor ops too (the path of other devices; for tests).
+    tensor_updates: bool,
 }
 
 impl AdamW {
@@ -149,6 +156,7 @@ impl AdamW {
                     offset,
                     len,
                     step: 0,
+                    moments: None,
                 });
                 offset += len;
             }
@@ -163,7 +171,14 @@ impl AdamW {
             groups: out,
             exp_avg: vec![0.0; offset],
             exp_avg_sq: vec![0.0; offset],
+            tensor_updates: false,
         })
+    }
+
+    /// Updates CPU parameters with the tensor-op update that other devices take (moments kept
+    /// as tensors, no in-place op), so the CPU tests check that path.
+    pub fn use_tensor_updates(&mut self, yes: bool) {
+        self.tensor_updates = yes;
     }
 
     /// The hyper-parameters.
@@ -201,12 +216,31 @@ impl AdamW {
 
     /// Global L2 norm of the gradients of the trained variables (those without a gradient
     /// count as zero), as `torch.nn.utils.clip_grad_norm_` computes it.
+    ///
+    /// CPU gradients are summed on the host; others on their device, then read back as one
+    /// scalar per device and step (the only value the update reads back).
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut sum = 0.0f64;
+        let mut on_device: Option<Tensor> = None;
         for (_, var) in self.vars() {
             if let Some(g) = grads.get(var.as_tensor()) {
-                sum += sum_of_squares(g)?;
+                if g.device().is_cpu() {
+                    sum += sum_of_squares(g)?;
+                } else {
+                    let s = g.to_dtype(DType::F32)?.sqr()?.sum_all()?;
+                    on_device = Some(match on_device {
+                        Some(acc) if acc.device().same_device(s.device()) => (acc + s)?,
+                        Some(acc) => {
+                            sum += f64::from(acc.to_scalar::<f32>()?);
+                            s
+                        }
+                        None => s,
+                    });
+                }
             }
+        }
+        if let Some(acc) = on_device {
+            sum += f64::from(acc.to_scalar::<f32>()?);
         }
         Ok(sum.sqrt())
     }
@@ -259,7 +293,14 @@ impl AdamW {
                         p.name
                     )));
                 };
-                in_place += usize::from(apply_update(&p.var, grad, m, v, &update)?);
+                in_place += usize::from(apply_update(
+                    &p.var,
+                    grad,
+                    (m, v),
+                    &mut p.moments,
+                    &update,
+                    self.tensor_updates,
+                )?);
                 updated += 1;
             }
         }
@@ -271,29 +312,32 @@ impl AdamW {
         })
     }
 
-    /// A copy of the state (names, shapes, step counts, moments).
-    pub fn state(&self) -> OptimizerState {
-        let params = self
-            .groups
-            .iter()
-            .flat_map(|g| g.params.iter())
-            .map(|p| ParamState {
+    /// A copy of the state (names, shapes, step counts, moments); moments kept on a device
+    /// are read back here (a checkpoint's only read of them).
+    pub fn state(&self) -> Result<OptimizerState> {
+        let host =
+            |buf: &[f32], p: &Param| buf.get(p.offset..p.offset + p.len).map(<[f32]>::to_vec);
+        let mut params = Vec::new();
+        for p in self.groups.iter().flat_map(|g| g.params.iter()) {
+            let (exp_avg, exp_avg_sq) = match &p.moments {
+                Some((m, v)) => (
+                    m.flatten_all()?.to_vec1::<f32>()?,
+                    v.flatten_all()?.to_vec1::<f32>()?,
+                ),
+                None => (
+                    host(&self.exp_avg, p).unwrap_or_default(),
+                    host(&self.exp_avg_sq, p).unwrap_or_default(),
+                ),
+            };
+            params.push(ParamState {
                 name: p.name.clone(),
                 shape: p.var.dims().to_vec(),
                 step: p.step,
-                exp_avg: self
-                    .exp_avg
-                    .get(p.offset..p.offset + p.len)
-                    .map(<[f32]>::to_vec)
-                    .unwrap_or_default(),
-                exp_avg_sq: self
-                    .exp_avg_sq
-                    .get(p.offset..p.offset + p.len)
-                    .map(<[f32]>::to_vec)
-                    .unwrap_or_default(),
-            })
-            .collect();
-        OptimizerState { params }
+                exp_avg,
+                exp_avg_sq,
+            });
+        }
+        Ok(OptimizerState { params })
     }
 
     /// Restores a state saved by [`AdamW::state`]: every parameter must be present under its
@@ -326,6 +370,8 @@ impl AdamW {
         for p in self.groups.iter_mut().flat_map(|g| g.params.iter_mut()) {
             if let Some(s) = by_name.get(p.name.as_str()) {
                 p.step = s.step;
+                // Device moments are made again from the host buffers at the next update.
+                p.moments = None;
                 let range = p.offset..p.offset + p.len;
                 if let Some(m) = self.exp_avg.get_mut(range.clone()) {
                     m.copy_from_slice(&s.exp_avg);
@@ -351,17 +397,44 @@ struct Update {
     grad_scale: f64,
 }
 
+/// The f32 constants of one update.
+struct UpdateConstants {
+    decay: f32,
+    step_size: f32,
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    inv_bc2_sqrt: f32,
+    scale: f32,
+}
+
 impl Update {
-    /// Updates `p`, `m`, `v` elementwise from `g`.
-    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    fn constants(&self) -> UpdateConstants {
         let t = self.step.min(i32::MAX as u64) as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2_sqrt = (1.0 - self.beta2.powi(t)).sqrt();
-        let decay = (1.0 - self.lr * self.weight_decay) as f32;
-        let step_size = (self.lr / bc1) as f32;
-        let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
-        let (eps, inv_bc2_sqrt) = (self.eps as f32, (1.0 / bc2_sqrt) as f32);
-        let scale = self.grad_scale as f32;
+        UpdateConstants {
+            decay: (1.0 - self.lr * self.weight_decay) as f32,
+            step_size: (self.lr / bc1) as f32,
+            b1: self.beta1 as f32,
+            b2: self.beta2 as f32,
+            eps: self.eps as f32,
+            inv_bc2_sqrt: (1.0 / bc2_sqrt) as f32,
+            scale: self.grad_scale as f32,
+        }
+    }
+
+    /// Updates `p`, `m`, `v` elementwise from `g`.
+    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let UpdateConstants {
+            decay,
+            step_size,
+            b1,
+            b2,
+            eps,
+            inv_bc2_sqrt,
+            scale,
+        } = self.constants();
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
             let g = g * scale;
             *p *= decay;
@@ -425,9 +498,10 @@ impl InplaceOp2 for InPlace<'_> {
 fn apply_update(
     var: &Var,
     grad: &Tensor,
-    m: &mut [f32],
-    v: &mut [f32],
+    (m, v): (&mut [f32], &mut [f32]),
+    moments: &mut Option<(Tensor, Tensor)>,
     u: &Update,
+    tensor_updates: bool,
 ) -> Result<bool> {
     let param = var.as_tensor();
     if grad.dims() != param.dims() {
@@ -438,7 +512,7 @@ fn apply_update(
         )));
     }
     let on_cpu = param.device().is_cpu() && grad.device().is_cpu();
-    if on_cpu && grad.dtype() == DType::F32 && param.is_contiguous() {
+    if on_cpu && !tensor_updates && grad.dtype() == DType::F32 && param.is_contiguous() {
         let grad = if grad.is_contiguous() {
             grad.clone()
         } else {
@@ -451,12 +525,26 @@ fn apply_update(
         param.inplace_op2(&grad, &op)?;
         return Ok(true);
     }
-    // Any other device or layout: update on the host and copy back.
-    let mut p = param.flatten_all()?.to_vec1::<f32>()?;
-    let g = grad.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    u.apply(&mut p, &g, m, v);
-    let new = Tensor::from_vec(p, param.shape(), param.device())?;
+    // Any other device or layout: the same update as tensor ops where the parameter is, the
+    // moments kept beside it.
+    let (m_t, v_t) = match moments.take() {
+        Some(mv) => mv,
+        None => (
+            Tensor::from_slice(m, param.shape(), param.device())?,
+            Tensor::from_slice(v, param.shape(), param.device())?,
+        ),
+    };
+    let k = u.constants();
+    let g = grad.to_dtype(DType::F32)?.affine(f64::from(k.scale), 0.0)?;
+    let m_t = (m_t.affine(f64::from(k.b1), 0.0)? + g.affine(f64::from(1.0 - k.b1), 0.0)?)?;
+    let v_t = (v_t.affine(f64::from(k.b2), 0.0)? + g.sqr()?.affine(f64::from(1.0 - k.b2), 0.0)?)?;
+    let denom = v_t
+        .sqrt()?
+        .affine(f64::from(k.inv_bc2_sqrt), f64::from(k.eps))?;
+    let step = m_t.affine(f64::from(k.step_size), 0.0)?.div(&denom)?;
+    let new = (param.affine(f64::from(k.decay), 0.0)? - step)?;
     var.set(&new)?;
+    *moments = Some((m_t, v_t));
     Ok(false)
 }
 
@@ -563,6 +651,62 @@ mod tests {
         }
     }
 
+    /// The tensor-op update (what a GPU runs) follows the in-place CPU update step for step,
+    /// with clipping and weight decay, and its moments come back through `state`.
+    #[test]
+    fn tensor_updates_follow_the_in_place_update() {
+        let cfg = AdamWConfig {
+            weight_decay: 0.01,
+            ..AdamWConfig::default()
+        };
+        let run = |tensor_updates: bool| {
+            let a = var(&[0.5, -1.0, 2.0, 0.25]);
+            let b = var(&[3.0, -0.5]);
+            let mut opt = AdamW::new(
+                vec![ParamGroup {
+                    name: "rest".into(),
+                    lr: 0.05,
+                    vars: vec![("a".into(), a.clone()), ("b".into(), b.clone())],
+                }],
+                cfg,
+            )
+            .unwrap();
+            opt.use_tensor_updates(tensor_updates);
+            let mut norms = Vec::new();
+            for k in 0..6 {
+                let loss = ((a.as_tensor().sqr().unwrap().sum_all().unwrap() * (1.0 + k as f64))
+                    .unwrap()
+                    + b.as_tensor().powf(3.0).unwrap().sum_all().unwrap())
+                .unwrap();
+                let stats = opt.step(&loss.backward().unwrap(), 0.9, Some(2.0)).unwrap();
+                assert_eq!(stats.updated, 2);
+                assert_eq!(stats.in_place, if tensor_updates { 0 } else { 2 });
+                norms.push((stats.grad_norm, stats.clip_scale));
+            }
+            let values = [a, b].map(|v| v.as_tensor().to_vec1::<f32>().unwrap());
+            (values, norms, opt.state().unwrap())
+        };
+        let (v_place, n_place, s_place) = run(false);
+        let (v_tensor, n_tensor, s_tensor) = run(true);
+        assert!(n_place.iter().any(|(_, c)| *c < 1.0), "the test clips");
+        for ((na, ca), (nb, cb)) in n_place.iter().zip(&n_tensor) {
+            assert!((na - nb).abs() < 1e-9 * na.max(1.0) && (ca - cb).abs() < 1e-9);
+        }
+        let close = |x: &[f32], y: &[f32]| {
+            x.iter()
+                .zip(y)
+                .all(|(p, q)| (p - q).abs() <= 1e-6 * p.abs().max(1.0))
+        };
+        for (x, y) in v_place.iter().zip(&v_tensor) {
+            assert!(close(x, y), "{x:?} vs {y:?}");
+        }
+        for (x, y) in s_place.params.iter().zip(&s_tensor.params) {
+            assert_eq!((x.step, &x.shape), (y.step, &y.shape));
+            assert!(close(&x.exp_avg, &y.exp_avg) && close(&x.exp_avg_sq, &y.exp_avg_sq));
+            assert!(x.exp_avg_sq.iter().all(|v| *v > 0.0));
+        }
+    }
+
     #[test]
     fn clipping_scales_by_the_global_norm() {
         let a = var(&[0.0, 0.0]);
@@ -626,7 +770,7 @@ mod tests {
         for _ in 0..3 {
             step(&w1, &mut o1);
         }
-        let saved = o1.state();
+        let saved = o1.state().unwrap();
         let weights = w1.as_tensor().copy().unwrap();
         for _ in 0..2 {
             step(&w1, &mut o1);
@@ -634,7 +778,7 @@ mod tests {
         let (w2, mut o2) = make();
         w2.set(&weights).unwrap();
         o2.load_state(&saved).unwrap();
-        assert_eq!(o2.state(), saved);
+        assert_eq!(o2.state().unwrap(), saved);
         for _ in 0..2 {
             step(&w2, &mut o2);
         }
@@ -666,7 +810,7 @@ mod tests {
         let stats = opt.step(&loss.backward().unwrap(), 1.0, None).unwrap();
         assert_eq!(stats.updated, 1);
         assert_eq!(unused.as_tensor().to_vec1::<f32>().unwrap(), vec![2.0]);
-        assert_eq!(opt.state().params[1].step, 0);
+        assert_eq!(opt.state().unwrap().params[1].step, 0);
     }
 
     #[test]

@@ -561,7 +561,7 @@ impl Trainer {
                 validation,
             };
             append_log(&self.opts.out_dir.join(LOG_FILE), &record)?;
-            let state = opt.state();
+            let state = opt.state()?;
             let meta = CheckpointMeta {
                 format: CHECKPOINT_FORMAT.into(),
                 stage_index: si,

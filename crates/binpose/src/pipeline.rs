@@ -239,6 +239,12 @@ impl Estimator {
     /// Loads a model bundle (see [`crate::model`]). A checkpoint that does not match the card's
     /// configuration fails here, naming the first mismatched tensors.
     pub fn load(model: &Path) -> Result<Self> {
+        Self::load_on(model, &Device::Cpu)
+    }
+
+    /// [`Estimator::load`] with the network on `device` (see [`linedet3d::parse_device`]); the
+    /// solvers run on the CPU.
+    pub fn load_on(model: &Path, device: &Device) -> Result<Self> {
         let paths = BundlePaths::resolve(model)?;
         let card = ModelCard::read(&paths.card)?;
         let context = || {
@@ -248,19 +254,18 @@ impl Estimator {
                 paths.card.display()
             )
         };
-        let device = Device::Cpu;
         match linedet3d::checkpoint::detect_format(&paths.weights).with_context(context)? {
             // One read: the metadata (the recorded architecture) and the tensors from the same
             // bytes.
             linedet3d::checkpoint::CheckpointFormat::Safetensors => {
                 let bytes = std::fs::read(&paths.weights)
                     .with_context(|| format!("reading {}", paths.weights.display()))?;
-                Self::from_safetensors(card, &bytes, &paths.weights).with_context(context)
+                Self::from_safetensors(card, &bytes, &paths.weights, device).with_context(context)
             }
             linedet3d::checkpoint::CheckpointFormat::PthZip => {
-                let tensors = linedet3d::checkpoint::read_checkpoint(&paths.weights, &device)
+                let tensors = linedet3d::checkpoint::read_checkpoint(&paths.weights, &Device::Cpu)
                     .with_context(context)?;
-                Self::from_parts(card, tensors, &paths.weights).with_context(context)
+                Self::from_parts(card, tensors, &paths.weights, device).with_context(context)
             }
         }
     }
@@ -268,18 +273,28 @@ impl Estimator {
     /// The model shipped with binpose, built into the library ([`crate::model::SHIPPED_CARD`],
     /// [`crate::model::SHIPPED_WEIGHTS`]): no file is read.
     pub fn shipped() -> Result<Self> {
+        Self::shipped_on(&Device::Cpu)
+    }
+
+    /// [`Estimator::shipped`] with the network on `device`.
+    pub fn shipped_on(device: &Device) -> Result<Self> {
         let name = Path::new("<shipped model>");
         let card = ModelCard::from_json(crate::model::SHIPPED_CARD, name)?;
-        Self::from_safetensors(card, crate::model::SHIPPED_WEIGHTS, name)
+        Self::from_safetensors(card, crate::model::SHIPPED_WEIGHTS, name, device)
     }
 
     /// The network of `card` from safetensors bytes: the architecture they record checked
     /// against the card before any tensor is built.
-    fn from_safetensors(card: ModelCard, bytes: &[u8], name: &Path) -> Result<Self> {
+    fn from_safetensors(
+        card: ModelCard,
+        bytes: &[u8],
+        name: &Path,
+        device: &Device,
+    ) -> Result<Self> {
         let recorded = crate::model::recorded_architecture(bytes, name)?;
         crate::model::check_architecture(&card, recorded, name)?;
         let tensors = linedet3d::checkpoint::read_safetensors_bytes(bytes, name, &Device::Cpu)?;
-        Self::from_parts(card, tensors, name)
+        Self::from_parts(card, tensors, name, device)
     }
 
     /// Builds the network of `card` from its weights. Every tensor the network needs must be
@@ -290,8 +305,17 @@ impl Estimator {
         card: ModelCard,
         tensors: std::collections::HashMap<String, Tensor>,
         name: &Path,
+        device: &Device,
     ) -> Result<Self> {
-        let device = Device::Cpu;
+        let device = device.clone();
+        let tensors = if device.is_cpu() {
+            tensors
+        } else {
+            tensors
+                .into_iter()
+                .map(|(k, t)| Ok((k, t.to_device(&device)?)))
+                .collect::<Result<_>>()?
+        };
         let (detector, report) =
             Detector::from_tensors(&card.config, card.stage, tensors, name, &device)?;
         if let Some(first) = report.unexpected.first() {

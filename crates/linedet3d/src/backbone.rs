@@ -291,6 +291,19 @@ impl BatchNorm {
         Ok(())
     }
 
+    /// [`Self::scale_shift`] as `[C]` tensors computed where the buffers are, in f32 as there,
+    /// then cast to `dtype`.
+    fn scale_shift_tensors(&self, dtype: DType) -> Result<(Tensor, Tensor)> {
+        let f = |t: &Tensor| t.to_dtype(DType::F32);
+        let inv_std = f(&self.running_var)?
+            .affine(1.0, f64::from(FROZEN_BN_EPS))?
+            .sqrt()?
+            .recip()?;
+        let scale = f(&self.weight)?.broadcast_mul(&inv_std)?;
+        let shift = (f(&self.bias)? - f(&self.running_mean)?.broadcast_mul(&scale)?)?;
+        Ok((scale.to_dtype(dtype)?, shift.to_dtype(dtype)?))
+    }
+
     /// `(scale, shift)` per channel, read from the current buffer values.
     fn scale_shift(&self) -> Result<(Vec<f32>, Vec<f32>)> {
         // Computed in f32 as DETR does (also for f64 networks: these are constants).
@@ -370,7 +383,11 @@ impl ConvBn {
     /// Transforms and keeps the weights for the Winograd path (inference of loaded, fixed
     /// weights).
     fn prepare_inference(&self) -> Result<()> {
-        if self.is_winograd_shape() && self.winograd.get().is_none() {
+        // The Winograd path is a CPU op: other devices never take it.
+        if self.is_winograd_shape()
+            && self.weight.device().is_cpu()
+            && self.winograd.get().is_none()
+        {
             let (scale, _) = self.bn.scale_shift()?;
             let ww = WinogradWeights::from_tensor(&self.weight, Some(&scale))?;
             // A concurrent caller may have set it first: same values.
@@ -390,6 +407,28 @@ impl ConvBn {
         // Only trainable norms train or calibrate; frozen ones never take the lock.
         if self.bn.trainable.is_some() && (train || self.bn.is_calibrating()) {
             return self.forward_batch_stats(x, residual, relu, train);
+        }
+        if !crate::ops::generic::takes_fast_path(x) {
+            // The frozen norm's constants stay on the device (no read-back per call).
+            let (scale, shift) = self.bn.scale_shift_tensors(x.dtype())?;
+            let epi = crate::ops::generic::TensorEpilogue {
+                scale: Some(scale),
+                shift: Some(shift),
+                relu,
+            };
+            let w = if train {
+                self.weight.clone()
+            } else {
+                self.weight.detach()
+            };
+            return crate::ops::generic::conv2d_fused(
+                x,
+                &w,
+                residual,
+                self.stride,
+                self.padding,
+                &epi,
+            );
         }
         let (scale, shift) = self.bn.scale_shift()?;
         if !train && self.is_winograd_shape() {

@@ -28,6 +28,14 @@ pub enum LinedetError {
     /// An input tensor is missing or has the wrong shape.
     #[error("input: {0}")]
     Input(String),
+    /// The device asked for is unknown, not built in or not present.
+    #[error("device {spec:?}: {message}")]
+    Device {
+        /// What the user asked for (`cpu`, `cuda`, `cuda:1`).
+        spec: String,
+        /// What is wrong and what to do.
+        message: String,
+    },
 }
 
 /// Result with [`LinedetError`].

@@ -69,7 +69,8 @@ pub fn read_input(path: &Path, device: &Device) -> Result<Tensor> {
 
 /// Runs the stage-`stage` network with the weights `weights` and the JSON configuration
 /// `config` (the reference's argument names; unknown keys ignored, missing ones defaulted) on
-/// the tensor `input` of `input`, writing `pred_logits` and `pred_lines` to `output`.
+/// the tensor `input` of `input`, writing `pred_logits` and `pred_lines` to `output`. On the
+/// CPU; [`detect_raw_on`] takes a device.
 pub fn detect_raw(
     weights: &Path,
     config: &Path,
@@ -77,7 +78,19 @@ pub fn detect_raw(
     input: &Path,
     output: &Path,
 ) -> Result<DetectRawSummary> {
-    let device = Device::Cpu;
+    detect_raw_on(weights, config, stage, input, output, &Device::Cpu)
+}
+
+/// [`detect_raw`] on `device` (see [`crate::device::parse_device`]).
+pub fn detect_raw_on(
+    weights: &Path,
+    config: &Path,
+    stage: u8,
+    input: &Path,
+    output: &Path,
+    device: &Device,
+) -> Result<DetectRawSummary> {
+    let device = device.clone();
     let cfg = LetrConfig::from_json_file(config)?;
     let (model, load) = Detector::load(&cfg, stage, weights, &device)?;
     let x = read_input(input, &device)?;

@@ -18,6 +18,7 @@ pub mod attention;
 pub mod checkpoint;
 pub mod config;
 pub mod detector;
+pub mod device;
 pub mod error;
 #[cfg(test)]
 mod gradcheck;
@@ -31,6 +32,7 @@ pub mod transformer;
 
 pub use config::LetrConfig;
 pub use detector::{param_groups, Detector, ParamGroups};
+pub use device::{cuda_built, parse_device};
 pub use error::{LinedetError, Result};
 pub use letr::{ImageMask, LetrOutput, LinePredictions};
 pub use nn::DropoutRng;

@@ -27,9 +27,8 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tens
     let out_dim = weight.dim(0)?;
     let x2 = x.reshape((rows, in_dim))?;
     let y = match bias {
-        // One op with its own backward (crate::ops::linear_2d) on the CPU.
-        Some(b) if x.device().is_cpu() => crate::ops::linear_2d(&x2, weight, b)?,
-        Some(b) => x2.matmul(&weight.t()?)?.broadcast_add(b)?,
+        // One op with its own backward on the CPU, composed of candle's ops elsewhere.
+        Some(b) => crate::ops::linear_2d(&x2, weight, b)?,
         None => x2.matmul(&weight.t()?)?,
     };
     let mut out_dims = dims;
@@ -124,25 +123,15 @@ impl LayerNorm {
 
     /// Normalises `[..., dim]` over its last axis.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if x.device().is_cpu() && x.rank() > 0 {
-            // One op with its own backward (crate::ops::layer_norm_2d).
-            let d = x.dim(D::Minus1)?;
-            let rows = x.elem_count() / d.max(1);
-            let y = crate::ops::layer_norm_2d(
-                &x.reshape((rows, d))?,
-                &self.weight,
-                &self.bias,
-                self.eps,
-            )?;
-            return Ok(y.reshape(x.shape())?);
+        if x.rank() == 0 {
+            return Err(LinedetError::Input("layer norm on a scalar".into()));
         }
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        Ok(normed
-            .broadcast_mul(&self.weight)?
-            .broadcast_add(&self.bias)?)
+        // One op with its own backward on the CPU, composed of candle's ops elsewhere.
+        let d = x.dim(D::Minus1)?;
+        let rows = x.elem_count() / d.max(1);
+        let y =
+            crate::ops::layer_norm_2d(&x.reshape((rows, d))?, &self.weight, &self.bias, self.eps)?;
+        Ok(y.reshape(x.shape())?)
     }
 }
 

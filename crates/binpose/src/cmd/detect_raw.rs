@@ -29,15 +29,27 @@ pub struct DetectRawArgs {
     /// Output safetensors file (`pred_logits`, `pred_lines`).
     #[arg(long)]
     pub output: PathBuf,
+    /// Where the network runs: cpu, cuda or cuda:N. CUDA needs a build with `--features
+    /// cuda` and an NVIDIA GPU (docs/gpu.md).
+    #[arg(long, default_value = "cpu", value_parser = linedet3d::device::DeviceSpec::parse_arg)]
+    pub device: linedet3d::device::DeviceSpec,
 }
 
 /// Runs `binpose detect-raw`.
 pub fn run(args: DetectRawArgs) -> Result<()> {
+    let device = args.device.open()?;
     let mut summary = None;
     crate::io::write_atomic_with(&args.output, |tmp| {
         summary = Some(
-            linedet3d::infer::detect_raw(&args.weights, &args.config, args.stage, &args.input, tmp)
-                .with_context(|| format!("detect-raw with weights {}", args.weights.display()))?,
+            linedet3d::infer::detect_raw_on(
+                &args.weights,
+                &args.config,
+                args.stage,
+                &args.input,
+                tmp,
+                &device,
+            )
+            .with_context(|| format!("detect-raw with weights {}", args.weights.display()))?,
         );
         Ok(())
     })?;

@@ -60,6 +60,10 @@ pub struct PredictArgs {
     /// Default: the model card's `flip_views`.
     #[arg(long, value_parser = binpose::pipeline::parse_flip_views)]
     pub flip_views: Option<u8>,
+    /// Where the network runs: cpu, cuda or cuda:N. CUDA needs a build with `--features
+    /// cuda` and an NVIDIA GPU (docs/gpu.md); the solvers run on the CPU either way.
+    #[arg(long, default_value = "cpu", value_parser = linedet3d::device::DeviceSpec::parse_arg)]
+    pub device: linedet3d::device::DeviceSpec,
 }
 
 fn bin_size(args: &PredictArgs) -> Result<BinSize> {
@@ -123,7 +127,7 @@ fn scans_in(dir: &Path) -> Result<Vec<PathBuf>> {
 pub fn run(args: PredictArgs) -> Result<()> {
     let size = bin_size(&args)?;
     let model = args.model.clone().unwrap_or_else(default_model_dir);
-    let mut est = Estimator::load(&model)?;
+    let mut est = Estimator::load_on(&model, &args.device.open()?)?;
     if let Some(p) = args.passes {
         est.set_zoom(p == 2);
     }

@@ -1028,7 +1028,8 @@ fn run(
 ///
 /// `x`: `[B, Cin, H, W]`, `weight`: `[Cout, Cin, kh, kw]`, `bias`: `[Cout]`; returns
 /// `[B, Cout, (H + 2p - kh) / s + 1, (W + 2p - kw) / s + 1]`. Differentiable in all three
-/// inputs for any H and W. f32 (or f64, for gradient checks) on the CPU.
+/// inputs for any H and W. f32 (or f64, for gradient checks); on a device other than the CPU
+/// (or under [`super::generic::with_device_generic`]) it runs [`super::generic::conv2d`].
 pub fn conv2d(
     x: &Tensor,
     weight: &Tensor,
@@ -1036,6 +1037,9 @@ pub fn conv2d(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
+    if !super::generic::takes_fast_path(x) {
+        return super::generic::conv2d(x, weight, bias, stride, padding);
+    }
     run(
         x,
         weight,
@@ -1059,6 +1063,10 @@ pub fn conv2d_fused(
     padding: usize,
     epilogue: &ConvEpilogue,
 ) -> Result<Tensor> {
+    if !super::generic::takes_fast_path(x) {
+        let epi = super::generic::TensorEpilogue::from_epilogue(epilogue, x.dtype(), x.device())?;
+        return super::generic::conv2d_fused(x, weight, residual, stride, padding, &epi);
+    }
     run(
         x,
         weight,

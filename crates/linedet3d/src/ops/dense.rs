@@ -194,6 +194,9 @@ impl RowOp for LinearOp {
 /// `x Wᵀ + b` for `x`: `[rows, in]`, `weight`: `[out, in]`, `bias`: `[out]` (f32 or f64 on the
 /// CPU), differentiable in all three.
 pub fn linear_2d(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if !super::generic::takes_fast_path(x) {
+        return super::generic::linear_2d(x, weight, bias);
+    }
     check_input(x, x.dtype(), "linear input")?;
     check_input(weight, x.dtype(), "linear weight")?;
     check_input(bias, x.dtype(), "linear bias")?;
@@ -301,6 +304,9 @@ impl RowOp for LayerNormOp {
 /// Layer norm over the last axis of `x`: `[rows, d]`, `weight` and `bias` `[d]` (f32 or f64
 /// on the CPU), differentiable in all three; biased variance and `eps` as `torch.nn.LayerNorm`.
 pub fn layer_norm_2d(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if !super::generic::takes_fast_path(x) {
+        return super::generic::layer_norm_2d(x, weight, bias, eps);
+    }
     check_input(x, x.dtype(), "layer norm input")?;
     check_input(weight, x.dtype(), "layer norm weight")?;
     check_input(bias, x.dtype(), "layer norm bias")?;
@@ -432,6 +438,9 @@ impl RowOp for BatchNormOp {
 /// batch, height and width; biased variance and `eps` as `torch.nn.BatchNorm2d` in train
 /// mode), `weight` and `bias` `[C]`; differentiable in all three. f32 or f64 on the CPU.
 pub fn batch_norm_nchw(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if !super::generic::takes_fast_path(x) {
+        return super::generic::batch_norm_nchw(x, weight, bias, eps);
+    }
     check_input(x, x.dtype(), "batch norm input")?;
     check_input(weight, x.dtype(), "batch norm weight")?;
     check_input(bias, x.dtype(), "batch norm bias")?;

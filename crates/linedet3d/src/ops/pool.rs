@@ -226,6 +226,9 @@ impl MaxPoolBackward {
 /// `x`: `[B, C, H, W]` f32 (or f64) on the CPU; returns `[B, C, (H - 1) / 2 + 1, (W - 1) / 2 + 1]`.
 /// Differentiable: the gradient goes to the first maximum of each window.
 pub fn max_pool2d_3x3_s2_p1(x: &Tensor) -> Result<Tensor> {
+    if !super::generic::takes_fast_path(x) {
+        return super::generic::max_pool2d_3x3_s2_p1(x);
+    }
     if !matches!(x.dtype(), DType::F32 | DType::F64) || !x.device().is_cpu() {
         bail!(
             "max_pool2d: input must be an f32 CPU tensor, got {:?} on {:?}",
