@@ -70,6 +70,8 @@ fn git_commit() -> Option<String> {
 
 /// Runs `cargo xtask compare`.
 pub fn run(args: CompareArgs) -> Result<()> {
+    // The device first: a wrong --device fails before any data is read.
+    let device = args.device.open()?;
     let default_data = args.data.dataset.is_none();
     let (dataset, json, split) = args.data.open()?;
     let n = dataset.len(split);
@@ -78,8 +80,7 @@ pub fn run(args: CompareArgs) -> Result<()> {
     let (cnn_dir, cnn) = crate::methods::load_cnn(args.cnn_model.as_deref())?;
 
     let solvers = [SolverKind::Paper, SolverKind::Robust, SolverKind::Refined];
-    let (_, letr) =
-        crate::methods::letr_runs(&letr_model, &args.device.open()?, &dataset, split, &solvers)?;
+    let (_, letr) = crate::methods::letr_runs(&letr_model, &device, &dataset, split, &solvers)?;
     let cnn_runs = crate::methods::cnn_runs(&cnn, &dataset, split, true);
     let classic = crate::methods::classic_runs(&dataset, split, true);
 

@@ -170,12 +170,14 @@ fn open_dataset(dataset: Option<&Path>, lines_dir: Option<&Path>) -> Result<(Dat
 
 /// Runs `cargo xtask eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
+    // The device first: a wrong --device fails before any data is read.
+    let device = args.device.open()?;
     let (dataset, json, split) = args.data.open()?;
     if args.method != MethodChoice::Letr {
         return run_baseline(&args, &dataset, split, &json);
     }
     let model_path = args.model.clone().unwrap_or_else(default_model_dir);
-    let mut est = Estimator::load_on(&model_path, &args.device.open()?)?;
+    let mut est = Estimator::load_on(&model_path, &device)?;
     if let Some(p) = args.passes {
         est.set_zoom(p == 2);
     }

@@ -5,7 +5,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_device;
 mod bench_torch;
+mod check_cuda;
 mod compare;
 mod defaults;
 mod eval;
@@ -42,6 +44,13 @@ enum Command {
     /// fixtures/fuzz/seeds for --seconds (each case a child process with time and memory
     /// limits); exits 1 on any failure, saved under target/fuzz.
     Fuzz(binpose_fuzz::FuzzArgs),
+    /// Time inference and training steps of a preset's network on one device (cpu, cuda),
+    /// with peak memory, as docs/gpu.md reports them.
+    BenchDevice(bench_device::BenchDeviceArgs),
+    /// Build binpose and xtask with `--features cuda` here, without a GPU or a system CUDA
+    /// toolkit (NVIDIA's PyPI wheels into target/cuda-venv), and run the device-generic op
+    /// tests in that build (docs/gpu.md).
+    CheckCuda(check_cuda::CheckCudaArgs),
     /// Record a bundle's architecture (the card's fields the weights' shapes do not show, such
     /// as nheads) in its weights' metadata, for bundles made before `train` recorded it.
     StampModel {
@@ -68,6 +77,8 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => train::run(args),
         Command::Compare(args) => compare::run(args),
         Command::BenchTorch(args) => bench_torch::run(args),
+        Command::CheckCuda(args) => check_cuda::run_check(args),
+        Command::BenchDevice(args) => bench_device::run(args),
         Command::Fuzz(args) => binpose_fuzz::run(&args).map(|_| ()),
         Command::StampModel { bundle } => {
             let paths = binpose::model::BundlePaths::resolve(&bundle)?;

@@ -486,7 +486,12 @@ impl Trainer {
                     &[purpose::DROPOUT, stage_key, epoch as u64, step as u64],
                 );
                 let x = batch.input_tensor(&device)?;
-                let shards = rayon::current_num_threads().min(batch.batch).max(1);
+                // Shards run on CPU threads; one GPU takes the batch whole.
+                let shards = if device.is_cpu() {
+                    rayon::current_num_threads().min(batch.batch).max(1)
+                } else {
+                    1
+                };
                 let (grads, losses) = batch_step(
                     &detector,
                     &dropout,
@@ -754,7 +759,7 @@ fn sharded_step(
 }
 
 /// The criterion's input: the last decoder layer first, then the auxiliary layers in order.
-fn layer_outputs(out: &linedet3d::LetrOutput) -> Vec<(Tensor, Tensor)> {
+pub fn layer_outputs(out: &linedet3d::LetrOutput) -> Vec<(Tensor, Tensor)> {
     std::iter::once((out.pred_logits.clone(), out.pred_lines.clone()))
         .chain(
             out.aux

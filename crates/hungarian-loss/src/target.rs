@@ -21,6 +21,26 @@ impl Target {
         Self { lines }
     }
 
+    /// `batch` fixed placeholder targets of four segments each, coordinates in `[0, 1)`, for
+    /// benchmarks of a training step (the loss's cost does not depend on the values).
+    pub fn placeholder_batch(batch: usize) -> Vec<Self> {
+        (0..batch)
+            .map(|i| {
+                Self::new(
+                    (0..4)
+                        .map(|j| {
+                            let mut l = [0f32; 6];
+                            for (k, v) in l.iter_mut().enumerate() {
+                                *v = (((i * 31 + j * 7 + k) as f32) * 0.618).fract();
+                            }
+                            l
+                        })
+                        .collect(),
+                )
+            })
+            .collect()
+    }
+
     /// A target from a `[T, 6]` tensor (any float dtype, any device).
     pub fn from_tensor(lines: &Tensor) -> Result<Self> {
         let dims = lines.dims();

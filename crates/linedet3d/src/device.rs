@@ -101,8 +101,9 @@ fn open(parsed: DeviceSpec) -> Result<Device> {
     match opened {
         Ok(Ok(device)) => Ok(device),
         Ok(Err(e)) => Err(fail(format!(
-            "cannot open CUDA device {ordinal}: {e} (is there a GPU with that number? \
-             `nvidia-smi -L` lists them)"
+            "cannot open CUDA device {ordinal}: {} (is there a GPU with that number? \
+             `nvidia-smi -L` lists them)",
+            without_backtrace(&e)
         ))),
         Err(_) => Err(fail(
             "no NVIDIA driver found (libcuda.so could not be loaded): this machine has no \
@@ -110,6 +111,20 @@ fn open(parsed: DeviceSpec) -> Result<Device> {
                 .into(),
         )),
     }
+}
+
+/// `e`'s message on one line: candle appends a backtrace when `RUST_BACKTRACE` is set.
+fn without_backtrace(e: &candle_core::Error) -> String {
+    let inner = match e {
+        candle_core::Error::WithBacktrace { inner, .. } => inner.as_ref(),
+        other => other,
+    };
+    inner
+        .to_string()
+        .lines()
+        .next()
+        .unwrap_or_default()
+        .to_string()
 }
 
 #[cfg(test)]

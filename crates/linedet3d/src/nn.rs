@@ -168,25 +168,52 @@ impl DropoutRng {
         out
     }
 
-    /// A mask of `x`'s shape holding 0 with probability `p` and `1 / (1 - p)` otherwise.
-    fn mask_like(&self, x: &Tensor, p: f32) -> Result<Tensor> {
-        let n = x.elem_count();
-        let keep = 1.0 / (1.0 - p);
-        let draw = |rng: &mut ChaCha8Rng| -> Vec<f32> {
-            (0..n)
-                .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
-                .collect()
-        };
-        let values = match STREAM.with(|s| s.borrow_mut().as_mut().map(draw)) {
-            Some(v) => v,
-            None => {
+    /// Runs `f` on this thread's stream if one is active, else on the shared generator.
+    fn with_rng<R>(&self, f: impl FnOnce(&mut ChaCha8Rng) -> R) -> Result<R> {
+        let mut f = Some(f);
+        let on_stream = STREAM.with(|s| {
+            let mut s = s.borrow_mut();
+            match (s.as_mut(), f.take()) {
+                (Some(rng), Some(f)) => Ok(f(rng)),
+                (_, f) => Err(f),
+            }
+        });
+        match on_stream {
+            Ok(r) => Ok(r),
+            Err(f) => {
                 let mut rng = self
                     .0
                     .lock()
                     .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
-                draw(&mut rng)
+                let f = f.ok_or_else(|| LinedetError::Config("dropout draw lost".into()))?;
+                Ok(f(&mut rng))
             }
-        };
+        }
+    }
+
+    /// A mask of `x`'s shape holding 0 with probability `p` and `1 / (1 - p)` otherwise.
+    ///
+    /// On the CPU every element is drawn from the ChaCha generator. On another device (a GPU)
+    /// the mask is drawn there, by the device's generator seeded from one draw of the ChaCha
+    /// generator: reproducible from the run's seed on that device, and no mask crosses from
+    /// the host.
+    fn mask_like(&self, x: &Tensor, p: f32) -> Result<Tensor> {
+        let n = x.elem_count();
+        let keep = 1.0 / (1.0 - p);
+        if !x.device().is_cpu() {
+            let seed = self.with_rng(|rng| rng.random::<u64>())?;
+            x.device().set_seed(seed)?;
+            let u = Tensor::rand(0f32, 1f32, x.shape(), x.device())?;
+            return Ok(u
+                .ge(f64::from(p))?
+                .to_dtype(x.dtype())?
+                .affine(f64::from(keep), 0.0)?);
+        }
+        let values = self.with_rng(|rng| -> Vec<f32> {
+            (0..n)
+                .map(|_| if rng.random::<f32>() < p { 0.0 } else { keep })
+                .collect()
+        })?;
         Ok(Tensor::from_vec(values, x.shape(), x.device())?.to_dtype(x.dtype())?)
     }
 }

@@ -89,21 +89,7 @@ fn build(name: &str) -> Case {
         },
     )
     .unwrap();
-    let targets = (0..batch)
-        .map(|i| {
-            Target::new(
-                (0..4)
-                    .map(|j| {
-                        let mut l = [0f32; 6];
-                        for (k, v) in l.iter_mut().enumerate() {
-                            *v = (((i * 31 + j * 7 + k) as f32) * 0.618).fract();
-                        }
-                        l
-                    })
-                    .collect(),
-            )
-        })
-        .collect();
+    let targets = Target::placeholder_batch(batch);
     Case::Train(Box::new(TrainCase {
         model,
         vars,
