@@ -22,7 +22,7 @@ use candle_nn::{VarBuilder, VarMap};
 use hungarian_loss::{LossConfig, SetCriterion, Target};
 use linedet3d::device::DeviceSpec;
 use linedet3d::ops::generic::with_device_generic;
-use linedet3d::{param_groups, Detector, DropoutRng, LetrConfig};
+use linedet3d::{param_groups, Detector, DropoutRng};
 
 /// Arguments of `cargo xtask bench-device`.
 #[derive(clap::Args)]
@@ -53,28 +53,30 @@ pub struct BenchDeviceArgs {
 }
 
 /// Bytes of the distinct storages behind the tracked tensors `loss` depends on (views of one
-/// storage counted once), and of those that are trained variables.
+/// storage counted once, at their largest contiguous view), and of those that hold trained
+/// variables.
 fn graph_bytes(loss: &Tensor) -> (usize, usize) {
-    let mut seen = std::collections::HashSet::new();
-    let (mut all, mut vars) = (0usize, 0usize);
+    let mut storages: std::collections::HashMap<usize, (usize, bool)> =
+        std::collections::HashMap::new();
     for t in loss.sorted_nodes() {
-        let key = {
+        let (key, contiguous) = {
             let (storage, layout) = t.storage_and_layout();
-            (
-                std::ptr::from_ref(&*storage) as usize,
-                layout.start_offset(),
-            )
+            (std::ptr::from_ref(&*storage) as usize, layout.is_contiguous())
         };
-        if !seen.insert(key.0) {
-            continue;
-        }
-        let bytes = t.elem_count() * t.dtype().size_in_bytes();
-        all += bytes;
-        if t.is_variable() {
-            vars += bytes;
-        }
+        // A broadcast or strided view is not the size of its storage: only contiguous views
+        // say how much it holds.
+        let bytes = if contiguous {
+            t.elem_count() * t.dtype().size_in_bytes()
+        } else {
+            0
+        };
+        let e = storages.entry(key).or_insert((0, false));
+        e.0 = e.0.max(bytes);
+        e.1 |= t.is_variable();
     }
-    (all, vars)
+    storages.values().fold((0, 0), |(all, vars), (b, is_var)| {
+        (all + b, vars + if *is_var { *b } else { 0 })
+    })
 }
 
 /// Samples a process-wide peak memory figure while alive.
@@ -184,11 +186,19 @@ pub fn run(args: BenchDeviceArgs) -> Result<()> {
 }
 
 fn bench(args: &BenchDeviceArgs) -> Result<()> {
-    let cfg = match args.preset.as_str() {
-        "paper" => LetrConfig::paper(),
-        "cpu" => LetrConfig::cpu(),
+    // The network as the preset's schedule trains it at this stage (the coarse model frozen
+    // in stage 2 where the schedule freezes it).
+    let schedule = match args.preset.as_str() {
+        "paper" => binpose_train::TrainConfig::paper(),
+        "cpu" => binpose_train::TrainConfig::cpu(),
         other => bail!("--preset {other}: use paper or cpu"),
     };
+    let stage = schedule
+        .stages
+        .iter()
+        .find(|s| s.network_stage() == args.stage)
+        .context("the preset's schedule has no such stage")?;
+    let cfg = schedule.network_for(stage);
     let device = args.device.open()?;
     let probe = MemoryProbe::start(&device);
     let vm = VarMap::new();

@@ -294,50 +294,43 @@ pub fn run_check(args: CheckCudaArgs) -> Result<()> {
         c
     };
 
+    // One package set and feature set for the build and the tests, so the tests reuse the
+    // build (another set would resolve other features and compile candle's kernels again).
+    let packages = [
+        "--locked",
+        "-p",
+        "linedet3d",
+        "-p",
+        "binpose-train",
+        "-p",
+        "binpose",
+        "-p",
+        "xtask",
+        "--features",
+        features,
+    ];
+    let with = |sub: &[&'static str], tail: &[&'static str]| -> Vec<&str> {
+        sub.iter().chain(&packages).chain(tail).copied().collect()
+    };
     let t = Instant::now();
     run(
-        &mut cargo_cmd(&[
-            "build",
-            "--locked",
-            "-p",
-            "binpose",
-            "-p",
-            "xtask",
-            "--features",
-            features,
-        ]),
-        "building binpose and xtask with --features cuda",
+        &mut cargo_cmd(&with(&["test", "--no-run"], &[])),
+        "building binpose and xtask (and their tests) with --features cuda",
     )?;
-    timings.push(("build binpose + xtask (cuda)", t.elapsed().as_secs_f64()));
+    timings.push((
+        "build binpose + xtask + tests (cuda)",
+        t.elapsed().as_secs_f64(),
+    ));
 
     if !args.no_tests {
         let t = Instant::now();
         run(
-            &mut cargo_cmd(&[
-                "test",
-                "--locked",
-                "-p",
-                "linedet3d",
-                "--features",
-                features,
-                "--lib",
-                "--test",
-                "device_generic",
-            ]),
+            &mut cargo_cmd(&with(&["test"], &["--test", "device_generic"])),
             "the device-generic op tests in the CUDA build",
         )?;
         run(
-            &mut cargo_cmd(&[
-                "test",
-                "--locked",
-                "-p",
-                "binpose-train",
-                "--features",
-                features,
-                "--lib",
-                "optim",
-            ]),
-            "the optimiser's tensor-op update in the CUDA build",
+            &mut cargo_cmd(&with(&["test"], &["--lib", "--", "device::", "optim::"])),
+            "the device and optimiser unit tests in the CUDA build",
         )?;
         timings.push((
             "device-generic tests (cuda build)",
