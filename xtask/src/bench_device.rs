@@ -61,7 +61,10 @@ fn graph_bytes(loss: &Tensor) -> (usize, usize) {
     for t in loss.sorted_nodes() {
         let (key, contiguous) = {
             let (storage, layout) = t.storage_and_layout();
-            (std::ptr::from_ref(&*storage) as usize, layout.is_contiguous())
+            (
+                std::ptr::from_ref(&*storage) as usize,
+                layout.is_contiguous(),
+            )
         };
         // A broadcast or strided view is not the size of its storage: only contiguous views
         // say how much it holds.
