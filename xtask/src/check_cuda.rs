@@ -287,7 +287,21 @@ pub fn run_check(args: CheckCudaArgs) -> Result<()> {
     let features = if args.cudnn { "cuda,cudnn" } else { "cuda" };
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let profile: &[&str] = if args.release { &["--release"] } else { &[] };
-    let cargo_cmd = |sub: &[&str]| {
+    // What runs the CUDA build's programs here: without NVIDIA's driver, the stub answers
+    // for it (a machine with the driver keeps the real one).
+    let has_driver = Command::new("sh")
+        .args(["-c", "ldconfig -p | grep -q 'libcuda.so.1 '"])
+        .status()
+        .is_ok_and(|s| s.success());
+    let mut run_env = env.clone();
+    if !has_driver {
+        for (k, v) in &mut run_env {
+            if k == "LD_LIBRARY_PATH" {
+                *v = format!("{v}:{}", stub.display());
+            }
+        }
+    }
+    let cargo_cmd = |sub: &[&str], env: &[(String, String)]| {
         let mut c = Command::new(&cargo);
         c.current_dir(&root).args(sub).args(profile);
         c.envs(env.iter().map(|(k, v)| (k.as_str(), v.as_str())));
@@ -314,7 +328,7 @@ pub fn run_check(args: CheckCudaArgs) -> Result<()> {
     };
     let t = Instant::now();
     run(
-        &mut cargo_cmd(&with(&["test", "--no-run"], &[])),
+        &mut cargo_cmd(&with(&["test", "--no-run"], &[]), &env),
         "building binpose and xtask (and their tests) with --features cuda",
     )?;
     timings.push((
@@ -325,11 +339,14 @@ pub fn run_check(args: CheckCudaArgs) -> Result<()> {
     if !args.no_tests {
         let t = Instant::now();
         run(
-            &mut cargo_cmd(&with(&["test"], &["--test", "device_generic"])),
+            &mut cargo_cmd(&with(&["test"], &["--test", "device_generic"]), &run_env),
             "the device-generic op tests in the CUDA build",
         )?;
         run(
-            &mut cargo_cmd(&with(&["test"], &["--lib", "--", "device::", "optim::"])),
+            &mut cargo_cmd(
+                &with(&["test"], &["--lib", "--", "device::", "optim::"]),
+                &run_env,
+            ),
             "the device and optimiser unit tests in the CUDA build",
         )?;
         timings.push((
@@ -339,7 +356,7 @@ pub fn run_check(args: CheckCudaArgs) -> Result<()> {
         let bin = target_dir
             .join(if args.release { "release" } else { "debug" })
             .join("binpose");
-        check_no_gpu_message(&bin, &root, &env, &stub)?;
+        check_no_gpu_message(&bin, &root, &run_env)?;
     }
 
     println!(
@@ -355,25 +372,8 @@ pub fn run_check(args: CheckCudaArgs) -> Result<()> {
 /// The CUDA build's `binpose predict --device cuda` on a machine without a GPU: a non-zero
 /// exit with one line that says so, not a panic. On a machine with a GPU it runs and prints
 /// the pose.
-fn check_no_gpu_message(
-    bin: &Path,
-    root: &Path,
-    env: &[(String, String)],
-    stub: &Path,
-) -> Result<()> {
+fn check_no_gpu_message(bin: &Path, root: &Path, env: &[(String, String)]) -> Result<()> {
     let scan = root.join("fixtures/scans/synth_test_0000_scan_000_positions.exr");
-    let has_driver = Command::new("sh")
-        .args(["-c", "ldconfig -p | grep -q 'libcuda.so.1 '"])
-        .status()
-        .is_ok_and(|s| s.success());
-    let mut env = env.to_vec();
-    if !has_driver {
-        for (k, v) in &mut env {
-            if k == "LD_LIBRARY_PATH" {
-                *v = format!("{v}:{}", stub.display());
-            }
-        }
-    }
     let out = Command::new(bin)
         .args(["predict"])
         .arg(&scan)

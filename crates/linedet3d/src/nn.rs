@@ -169,26 +169,15 @@ impl DropoutRng {
     }
 
     /// Runs `f` on this thread's stream if one is active, else on the shared generator.
-    fn with_rng<R>(&self, f: impl FnOnce(&mut ChaCha8Rng) -> R) -> Result<R> {
-        let mut f = Some(f);
-        let on_stream = STREAM.with(|s| {
-            let mut s = s.borrow_mut();
-            match (s.as_mut(), f.take()) {
-                (Some(rng), Some(f)) => Ok(f(rng)),
-                (_, f) => Err(f),
-            }
-        });
-        match on_stream {
-            Ok(r) => Ok(r),
-            Err(f) => {
-                let mut rng = self
-                    .0
-                    .lock()
-                    .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
-                let f = f.ok_or_else(|| LinedetError::Config("dropout draw lost".into()))?;
-                Ok(f(&mut rng))
-            }
+    fn with_rng<R>(&self, mut f: impl FnMut(&mut ChaCha8Rng) -> R) -> Result<R> {
+        if let Some(r) = STREAM.with(|s| s.borrow_mut().as_mut().map(&mut f)) {
+            return Ok(r);
         }
+        let mut rng = self
+            .0
+            .lock()
+            .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
+        Ok(f(&mut rng))
     }
 
     /// A mask of `x`'s shape holding 0 with probability `p` and `1 / (1 - p)` otherwise.
