@@ -124,8 +124,18 @@ impl Toolkit {
                     }
                 }
             }
-            for (name, versioned) in LINKED_LIBRARIES {
-                let link = self.root.join("lib").join(name);
+            // cuDNN's wheel (`--cudnn`) has its own folder beside `cu13`.
+            let cudnn = self.root.parent().map(|p| p.join("cudnn/lib"));
+            let links = LINKED_LIBRARIES
+                .iter()
+                .map(|(n, v)| (self.root.join("lib"), *n, *v))
+                .chain(
+                    cudnn
+                        .filter(|d| d.join("libcudnn.so.9").exists())
+                        .map(|d| (d, "libcudnn.so", "libcudnn.so.9")),
+                );
+            for (dir, name, versioned) in links {
+                let link = dir.join(name);
                 if std::fs::symlink_metadata(&link).is_err() {
                     std::os::unix::fs::symlink(versioned, &link)
                         .with_context(|| format!("linking {}", link.display()))?;

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use bin_cloud::{Dataset, Split};
 use binpose::evaluate::{
     draw_comparison, evaluate_with, markdown_scene_table, markdown_table, method_csv,
@@ -171,6 +171,12 @@ fn open_dataset(dataset: Option<&Path>, lines_dir: Option<&Path>) -> Result<(Dat
 /// Runs `cargo xtask eval`.
 pub fn run(args: EvalArgs) -> Result<()> {
     // The device first: a wrong --device fails before any data is read.
+    if args.method != MethodChoice::Letr && args.device != linedet3d::device::DeviceSpec::Cpu {
+        bail!(
+            "--device {}: the baselines run on the CPU; --device applies to --method letr",
+            args.device
+        );
+    }
     let device = args.device.open()?;
     let (dataset, json, split) = args.data.open()?;
     if args.method != MethodChoice::Letr {

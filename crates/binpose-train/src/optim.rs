@@ -535,16 +535,22 @@ fn apply_update(
         ),
     };
     let k = u.constants();
-    let g = grad.to_dtype(DType::F32)?.affine(f64::from(k.scale), 0.0)?;
+    // Detached throughout: a variable's gradient may still carry the graph it was computed
+    // from (a convolution's weight gradient is itself a convolution of the activations), and
+    // moments built on it would keep every step's activations alive.
+    let g = grad
+        .detach()
+        .to_dtype(DType::F32)?
+        .affine(f64::from(k.scale), 0.0)?;
     let m_t = (m_t.affine(f64::from(k.b1), 0.0)? + g.affine(f64::from(1.0 - k.b1), 0.0)?)?;
     let v_t = (v_t.affine(f64::from(k.b2), 0.0)? + g.sqr()?.affine(f64::from(1.0 - k.b2), 0.0)?)?;
     let denom = v_t
         .sqrt()?
         .affine(f64::from(k.inv_bc2_sqrt), f64::from(k.eps))?;
     let step = m_t.affine(f64::from(k.step_size), 0.0)?.div(&denom)?;
-    let new = (param.affine(f64::from(k.decay), 0.0)? - step)?;
+    let new = (param.detach().affine(f64::from(k.decay), 0.0)? - step)?;
     var.set(&new)?;
-    *moments = Some((m_t, v_t));
+    *moments = Some((m_t.detach(), v_t.detach()));
     Ok(false)
 }
 
@@ -683,6 +689,25 @@ mod tests {
                 assert_eq!(stats.in_place, if tensor_updates { 0 } else { 2 });
                 norms.push((stats.grad_norm, stats.clip_scale));
             }
+            // The moments kept between steps hold no graph (that would keep each step's
+            // activations alive on a GPU).
+            for p in opt.groups.iter().flat_map(|g| &g.params) {
+                if let Some((m, v)) = &p.moments {
+                    assert!(
+                        !m.track_op() && !v.track_op(),
+                        "{}: moments track a graph",
+                        p.name
+                    );
+                }
+            }
+            assert_eq!(
+                opt.groups
+                    .iter()
+                    .flat_map(|g| &g.params)
+                    .filter(|p| p.moments.is_some())
+                    .count(),
+                if tensor_updates { 2 } else { 0 }
+            );
             let values = [a, b].map(|v| v.as_tensor().to_vec1::<f32>().unwrap());
             (values, norms, opt.state().unwrap())
         };

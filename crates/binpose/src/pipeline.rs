@@ -443,32 +443,31 @@ pub fn flipped_batch(x: &Tensor, views: u8) -> Result<Tensor> {
     if n != 1 || c != 3 {
         bail!("flip views need one [1, 3, H, W] input, got {:?}", x.dims());
     }
-    let data: Vec<f32> = x.flatten_all()?.to_vec1()?;
-    let plane = h * w;
-    let mut out = Vec::with_capacity(data.len() * views as usize);
+    // Built where the input is (reversed index selects, a sign per channel): on a GPU the
+    // views are made there, without a round trip through the host.
+    let dev = x.device();
+    let reversed = |n: usize| -> Result<Tensor> {
+        let idx: Vec<u32> = (0..n).rev().map(|i| i as u32).collect();
+        Ok(Tensor::from_vec(idx, n, dev)?)
+    };
+    let (rev_cols, rev_rows) = (reversed(w)?, reversed(h)?);
+    let x = x.to_dtype(candle_core::DType::F32)?;
+    let mut out = Vec::with_capacity(views as usize);
     for v in 0..views {
         let (flip_cols, flip_rows) = (v & 1 == 1, v & 2 == 2);
-        for ch in 0..3 {
-            let sign = if (ch == 0 && flip_cols) || (ch == 1 && flip_rows) {
-                -1.0
-            } else {
-                1.0
-            };
-            let src = &data[ch * plane..(ch + 1) * plane];
-            for row in 0..h {
-                let r = if flip_rows { h - 1 - row } else { row };
-                for col in 0..w {
-                    let k = if flip_cols { w - 1 - col } else { col };
-                    out.push(sign * src[r * w + k]);
-                }
-            }
+        let mut t = x.clone();
+        if flip_cols {
+            t = t.index_select(&rev_cols, 3)?;
         }
+        if flip_rows {
+            t = t.index_select(&rev_rows, 2)?;
+        }
+        let sign = |flip: bool| if flip { -1f32 } else { 1f32 };
+        let signs =
+            Tensor::new(&[sign(flip_cols), sign(flip_rows), 1f32], dev)?.reshape((1, 3, 1, 1))?;
+        out.push(t.broadcast_mul(&signs)?);
     }
-    Ok(Tensor::from_vec(
-        out,
-        (views as usize, 3, h, w),
-        x.device(),
-    )?)
+    Ok(Tensor::cat(&out, 0)?)
 }
 
 /// Maps a normalised segment of flip view `view` (see [`flipped_batch`]) back to the input's

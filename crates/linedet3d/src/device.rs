@@ -2,7 +2,8 @@
 //!
 //! The CPU is always there. CUDA needs a build with the `cuda` cargo feature (candle's CUDA
 //! backend; `docs/gpu.md`) and, at run time, NVIDIA's driver and a GPU. Every way this can
-//! fail is a one-line error that says what to do, never a panic.
+//! fail once the program runs is a one-line error that says what to do, never a panic (a CUDA
+//! build on a machine without the driver's library is stopped by the loader before that).
 
 use candle_core::Device;
 
@@ -92,25 +93,15 @@ fn open(parsed: DeviceSpec) -> Result<Device> {
                 .into(),
         ));
     }
-    // cudarc loads NVIDIA's driver library on first use and panics when it is absent: catch
-    // that (quietly) and say it in one line.
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
-    let opened = std::panic::catch_unwind(|| Device::new_cuda(ordinal));
-    std::panic::set_hook(hook);
-    match opened {
-        Ok(Ok(device)) => Ok(device),
-        Ok(Err(e)) => Err(fail(format!(
+    // candle links cudarc's driver API at build time: a CUDA build without NVIDIA's driver
+    // library does not start (the loader says so), so here the driver is there and answers.
+    Device::new_cuda(ordinal).map_err(|e| {
+        fail(format!(
             "cannot open CUDA device {ordinal}: {} (is there a GPU with that number? \
              `nvidia-smi -L` lists them)",
             without_backtrace(&e)
-        ))),
-        Err(_) => Err(fail(
-            "no NVIDIA driver found (libcuda.so could not be loaded): this machine has no \
-             usable GPU; use --device cpu"
-                .into(),
-        )),
-    }
+        ))
+    })
 }
 
 /// `e`'s message on one line: candle appends a backtrace when `RUST_BACKTRACE` is set.
@@ -152,7 +143,7 @@ mod tests {
             let e = e.to_string();
             assert!(!e.contains('\n'), "{e}");
             if cuda_built() {
-                assert!(e.contains("driver") || e.contains("cannot open"), "{e}");
+                assert!(e.contains("cannot open CUDA device 0"), "{e}");
             } else {
                 assert!(e.contains("--features cuda"), "{e}");
             }

@@ -7,6 +7,7 @@
 //! elsewhere), dropout draws from a seeded ChaCha generator (training is reproducible from the
 //! seed).
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use candle_core::{Module, Tensor, D};
@@ -138,21 +139,29 @@ impl LayerNorm {
 /// A seeded random generator shared by every dropout layer of one model, so that a training
 /// run is reproducible from its seed.
 #[derive(Debug, Clone)]
-pub struct DropoutRng(Arc<Mutex<ChaCha8Rng>>);
+pub struct DropoutRng {
+    rng: Arc<Mutex<ChaCha8Rng>>,
+    /// Whether a device's generator (a GPU's) was seeded from `rng` since the last reseed.
+    device_seeded: Arc<AtomicBool>,
+}
 
 impl DropoutRng {
     /// A generator seeded with `seed`.
     pub fn new(seed: u64) -> Self {
-        Self(Arc::new(Mutex::new(ChaCha8Rng::seed_from_u64(seed))))
+        Self {
+            rng: Arc::new(Mutex::new(ChaCha8Rng::seed_from_u64(seed))),
+            device_seeded: Arc::new(AtomicBool::new(false)),
+        }
     }
 
     /// Restarts the generator from `seed` (shared by all layers holding this generator).
     pub fn reseed(&self, seed: u64) -> Result<()> {
         let mut rng = self
-            .0
+            .rng
             .lock()
             .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
         *rng = ChaCha8Rng::seed_from_u64(seed);
+        self.device_seeded.store(false, Ordering::SeqCst);
         Ok(())
     }
 
@@ -174,7 +183,7 @@ impl DropoutRng {
             return Ok(r);
         }
         let mut rng = self
-            .0
+            .rng
             .lock()
             .map_err(|_| LinedetError::Config("dropout generator lock poisoned".into()))?;
         Ok(f(&mut rng))
@@ -183,15 +192,19 @@ impl DropoutRng {
     /// A mask of `x`'s shape holding 0 with probability `p` and `1 / (1 - p)` otherwise.
     ///
     /// On the CPU every element is drawn from the ChaCha generator. On another device (a GPU)
-    /// the mask is drawn there, by the device's generator seeded from one draw of the ChaCha
-    /// generator: reproducible from the run's seed on that device, and no mask crosses from
-    /// the host.
+    /// the mask is drawn there, by the device's generator, seeded from one draw of the ChaCha
+    /// generator at the first mask after each [`DropoutRng::reseed`] (once per training step;
+    /// on every mask within a [`DropoutRng::with_stream`]): reproducible from the run's seed on
+    /// that device, and no mask crosses from the host.
     fn mask_like(&self, x: &Tensor, p: f32) -> Result<Tensor> {
         let n = x.elem_count();
         let keep = 1.0 / (1.0 - p);
         if !x.device().is_cpu() {
-            let seed = self.with_rng(|rng| rng.random::<u64>())?;
-            x.device().set_seed(seed)?;
+            let on_stream = STREAM.with(|s| s.borrow().is_some());
+            if on_stream || !self.device_seeded.swap(true, Ordering::SeqCst) {
+                let seed = self.with_rng(|rng| rng.random::<u64>())?;
+                x.device().set_seed(seed)?;
+            }
             let u = Tensor::rand(0f32, 1f32, x.shape(), x.device())?;
             return Ok(u
                 .ge(f64::from(p))?

@@ -125,9 +125,11 @@ fn scans_in(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Runs `binpose predict`.
 pub fn run(args: PredictArgs) -> Result<()> {
+    // The device first: a wrong --device fails before any file is read.
+    let device = args.device.open()?;
     let size = bin_size(&args)?;
     let model = args.model.clone().unwrap_or_else(default_model_dir);
-    let mut est = Estimator::load_on(&model, &args.device.open()?)?;
+    let mut est = Estimator::load_on(&model, &device)?;
     if let Some(p) = args.passes {
         est.set_zoom(p == 2);
     }
