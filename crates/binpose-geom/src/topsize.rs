@@ -15,7 +15,11 @@
 //!
 //! An axis is measured only when both of its sides are seen: a side whose edge samples touch
 //! the image's frame (the frame cuts the rim there, see the `image_width` argument) or with
-//! too few samples keeps the guess for that axis, and [`TopSizeEstimate::measured`] says so.
+//! too few samples is not measured, and [`TopSizeEstimate::measured`] says so. With one side
+//! of an axis seen, that side's edge is used and the other keeps its guessed place, pushed out
+//! to where the rim is still seen on that side (the end of the rim points' run along the two
+//! sides running towards it, with no gap over [`RUN_GAP_MM`]); with neither seen the axis
+//! keeps the guess.
 
 use nalgebra::{Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -249,18 +253,48 @@ fn measure(
         let edge = |side| measure_side(&top, &geo, side, band, cfg);
         let mut shift = Vector3::zeros();
         for axis in 0..2 {
-            match (edge(2 * axis), edge(2 * axis + 1)) {
-                (Some(plus), Some(minus)) => {
-                    let h = half[axis] + 0.5 * (plus + minus);
-                    if h.is_finite() && 2.0 * h >= MIN_TOP_SIDE_MM {
-                        half[axis] = h;
-                        shift[axis] = 0.5 * (plus - minus);
-                        measured[axis] = true;
-                    } else {
-                        measured[axis] = false;
+            let (plus, minus) = (edge(2 * axis), edge(2 * axis + 1));
+            // One side seen: its edge is where it was measured; the other side keeps its
+            // guessed place, pushed out to where the rim is still seen on that side: along
+            // the two sides that run towards it, the end of the rim points' run from the
+            // centre outward with no gap over RUN_GAP_MM (a side cut off by the frame lies
+            // beyond; clutter or a neighbour past a gap does not count).
+            let one_sided = |measured_edge: f64, sign: f64| {
+                let across = 1 - axis;
+                let mut along: Vec<f64> = top
+                    .iter()
+                    .filter(|(b, _)| (b[across].abs() - half[across]).abs() <= band)
+                    .map(|(b, _)| sign * b[axis])
+                    .filter(|c| *c >= 0.0)
+                    .collect();
+                along.sort_by(f64::total_cmp);
+                let mut seen = 0.0f64;
+                for c in along {
+                    if c - seen > RUN_GAP_MM {
+                        break;
                     }
+                    seen = c;
                 }
-                _ => measured[axis] = false,
+                let other = half[axis].max(seen);
+                (measured_edge, other)
+            };
+            let edges = match (plus, minus) {
+                (Some(p), Some(m)) => Some((half[axis] + p, half[axis] + m)),
+                (Some(p), None) => Some(one_sided(half[axis] + p, -1.0)),
+                (None, Some(m)) => {
+                    let (m_edge, p_edge) = one_sided(half[axis] + m, 1.0);
+                    Some((p_edge, m_edge))
+                }
+                (None, None) => None,
+            };
+            measured[axis] = false;
+            if let Some((e_plus, e_minus)) = edges {
+                let h = 0.5 * (e_plus + e_minus);
+                if h.is_finite() && 2.0 * h >= MIN_TOP_SIDE_MM {
+                    half[axis] = h;
+                    shift[axis] = 0.5 * (e_plus - e_minus);
+                    measured[axis] = plus.is_some() && minus.is_some();
+                }
             }
         }
         pose = Pose::new(pose.rotation, pose.translation_mm + pose.rotation * shift);

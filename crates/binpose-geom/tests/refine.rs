@@ -300,8 +300,10 @@ fn structured(
     (img, cw)
 }
 
-/// The frame cuts the bin's +x side: with the image layout that axis is not measured and
-/// keeps the guess; the other axis is measured, and the pose is still right.
+/// The frame cuts the bin's +x side: with the image layout that axis is not measured; its
+/// cut side keeps the guessed place where the guess reaches past the rim in view, and is
+/// pushed out to the end of the rim in view where it does not; the other axis is measured,
+/// and the pose is still right.
 #[test]
 fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
     let gt = truth();
@@ -328,12 +330,26 @@ fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
         (0..w, v0 as usize..h)
     };
     let (cloud, width) = structured(&pts, f, (w, h), cols, rows);
-    let bin_guess = BinDimensions::new(620.0, 380.0, 250.0).unwrap();
     let cfg = RefineConfig::default();
+    // The guess (620: +-310) reaches past the rim in view (x = -300 to +180): kept.
+    let bin_guess = BinDimensions::new(620.0, 380.0, 250.0).unwrap();
     let out = refine_pose_free_size(&cloud, width, &gt, &bin_guess, &cfg).unwrap();
     assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
-    assert!((out.top.length_mm - 620.0).abs() < 1e-9, "{:?}", out.top);
+    assert!((out.top.length_mm - 620.0).abs() < 1.0, "{:?}", out.top);
     assert!((out.top.width_mm - 400.0).abs() < 4.0, "{:?}", out.top);
+    let (_, er) = errors(&gt, &out.refinement.pose);
+    assert!(er < 1.0, "{er} deg");
+    // A guess shorter than the rim in view (420: +-210; the frame cuts the rim from x = +180
+    // on, farther out on some rows): the cut side is pushed out to where the rim leaves the
+    // image, at least 480 mm from the seen side, and not past the true 600.
+    let short = BinDimensions::new(420.0, 380.0, 250.0).unwrap();
+    let out = refine_pose_free_size(&cloud, width, &gt, &short, &cfg).unwrap();
+    assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
+    assert!(
+        out.top.length_mm > 475.0 && out.top.length_mm < 605.0,
+        "{:?}",
+        out.top
+    );
     let (_, er) = errors(&gt, &out.refinement.pose);
     assert!(er < 1.0, "{er} deg");
 }
