@@ -124,13 +124,11 @@ impl Toolkit {
                     }
                 }
             }
-            // cuDNN's wheel (`--cudnn`) has its own folder beside `cu13`.
-            let cudnn = self.root.parent().map(|p| p.join("cudnn/lib"));
             let links = LINKED_LIBRARIES
                 .iter()
                 .map(|(n, v)| (self.root.join("lib"), *n, *v))
                 .chain(
-                    cudnn
+                    self.cudnn_lib()
                         .filter(|d| d.join("libcudnn.so.9").exists())
                         .map(|d| (d, "libcudnn.so", "libcudnn.so.9")),
                 );
@@ -145,6 +143,14 @@ impl Toolkit {
         Ok(())
     }
 
+    /// cuDNN's wheel (`--cudnn`) has its own library folder beside `cu13`, when installed.
+    fn cudnn_lib(&self) -> Option<PathBuf> {
+        self.root
+            .parent()
+            .map(|p| p.join("cudnn/lib"))
+            .filter(|d| d.exists())
+    }
+
     /// The environment that points a build at the toolkit.
     fn env(&self, compute_cap: u32, target_dir: &Path, stub: &Path) -> Vec<(String, String)> {
         let s = |p: &Path| p.display().to_string();
@@ -152,12 +158,7 @@ impl Toolkit {
         let lib = self.root.join("lib");
         let path = std::env::var("PATH").unwrap_or_default();
         let mut libs = vec![s(&lib)];
-        // cuDNN's wheel has its own folder.
-        if let Some(cudnn) = self.root.parent().map(|p| p.join("cudnn/lib")) {
-            if cudnn.exists() {
-                libs.push(s(&cudnn));
-            }
-        }
+        libs.extend(self.cudnn_lib().as_deref().map(s));
         vec![
             ("CUDA_HOME".into(), s(&self.root)),
             ("CUDA_PATH".into(), s(&self.root)),

@@ -217,8 +217,8 @@ impl AdamW {
     /// Global L2 norm of the gradients of the trained variables (those without a gradient
     /// count as zero), as `torch.nn.utils.clip_grad_norm_` computes it.
     ///
-    /// CPU gradients are summed on the host; others on their device, then read back as one
-    /// scalar per device and step (the only value the update reads back).
+    /// CPU gradients are summed on the host; others on their device (the model's one), then
+    /// read back as one scalar per step (the only value the update reads back).
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
         let mut sum = 0.0f64;
         let mut on_device: Option<Tensor> = None;
@@ -229,11 +229,7 @@ impl AdamW {
                 } else {
                     let s = g.to_dtype(DType::F32)?.sqr()?.sum_all()?;
                     on_device = Some(match on_device {
-                        Some(acc) if acc.device().same_device(s.device()) => (acc + s)?,
-                        Some(acc) => {
-                            sum += f64::from(acc.to_scalar::<f32>()?);
-                            s
-                        }
+                        Some(acc) => (acc + s)?,
                         None => s,
                     });
                 }

@@ -372,6 +372,15 @@ impl ConvBn {
         })
     }
 
+    /// The weight, detached unless `train` (no graph in inference).
+    fn weight_for(&self, train: bool) -> Tensor {
+        if train {
+            self.weight.clone()
+        } else {
+            self.weight.detach()
+        }
+    }
+
     /// A 3x3, stride-1, padding-1 f32 convolution (the Winograd path's shape).
     fn is_winograd_shape(&self) -> bool {
         self.stride == 1
@@ -416,14 +425,9 @@ impl ConvBn {
                 shift: Some(shift),
                 relu,
             };
-            let w = if train {
-                self.weight.clone()
-            } else {
-                self.weight.detach()
-            };
             return crate::ops::generic::conv2d_fused(
                 x,
-                &w,
+                &self.weight_for(train),
                 residual,
                 self.stride,
                 self.padding,
@@ -455,13 +459,7 @@ impl ConvBn {
             shift: Some(shift),
             relu,
         };
-        let detached;
-        let w = if train {
-            &self.weight
-        } else {
-            detached = self.weight.detach();
-            &detached
-        };
+        let w = &self.weight_for(train);
         conv2d_fused(x, w, residual, self.stride, self.padding, &epi)
     }
 
@@ -479,13 +477,7 @@ impl ConvBn {
             shift: None,
             relu: false,
         };
-        let detached;
-        let w = if train {
-            &self.weight
-        } else {
-            detached = self.weight.detach();
-            &detached
-        };
+        let w = &self.weight_for(train);
         let y = conv2d_fused(x, w, None, self.stride, self.padding, &plain)?;
         let mut y = self.bn.forward_batch_stats(&y, train)?;
         if let Some(r) = residual {

@@ -61,27 +61,28 @@ fn grad_of(grads: &candle_core::backprop::GradStore, v: &Var, what: &str) -> Ten
         .clone()
 }
 
+/// `max |t|` in f64.
+fn max_abs(t: &Tensor) -> f64 {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
+}
+
+/// `max |a - b| / max(max |b|, floor)`.
+fn diff_over(a: &Tensor, b: &Tensor, floor: f64) -> f64 {
+    assert_eq!(a.dims(), b.dims());
+    let d = (a.to_dtype(DType::F64).unwrap() - b.to_dtype(DType::F64).unwrap()).unwrap();
+    max_abs(&d) / max_abs(b).max(floor)
+}
+
 /// `max |a - b| / max(|b|, 1)`.
 fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.dims(), b.dims());
-    let a = a.to_dtype(DType::F64).unwrap();
-    let b = b.to_dtype(DType::F64).unwrap();
-    let d = (&a - &b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap();
-    let s = b
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap();
-    d / s.max(1.0)
+    diff_over(a, b, 1.0)
 }
 
 /// The generic path's output and gradients equal the fast op's (f32, relative `tol`).
@@ -259,16 +260,7 @@ fn fixtures() -> std::path::PathBuf {
 
 /// `max |a - b| / max |b|`.
 fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
-    let s = b
-        .to_dtype(DType::F64)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f64>()
-        .unwrap();
-    rel_diff(a, b) * s.max(1.0) / s.max(1e-12)
+    diff_over(a, b, 1e-12)
 }
 
 #[test]

@@ -208,11 +208,7 @@ pub fn batch_norm_nchw(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> 
             bias.dims()
         );
     }
-    let mean = x.mean_keepdim((0, 2, 3))?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim((0, 2, 3))?;
-    let normed = centred.broadcast_div(&(var + eps)?.sqrt()?)?;
-    normed
+    normalised(x, (0, 2, 3), eps)?
         .broadcast_mul(&per_channel(weight)?)?
         .broadcast_add(&per_channel(bias)?)
 }
@@ -220,11 +216,16 @@ pub fn batch_norm_nchw(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> 
 /// [`crate::ops::layer_norm_2d`] on any device (over the last axis, biased variance).
 pub fn layer_norm_2d(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     check_dtypes(&[x, weight, bias], "layer norm")?;
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    let normed = centred.broadcast_div(&(var + eps)?.sqrt()?)?;
-    normed.broadcast_mul(weight)?.broadcast_add(bias)
+    normalised(x, D::Minus1, eps)?
+        .broadcast_mul(weight)?
+        .broadcast_add(bias)
+}
+
+/// `(x - mean) / sqrt(var + eps)` over `dims` (biased variance).
+fn normalised(x: &Tensor, dims: impl candle_core::shape::Dims + Copy, eps: f64) -> Result<Tensor> {
+    let centred = x.broadcast_sub(&x.mean_keepdim(dims)?)?;
+    let var = centred.sqr()?.mean_keepdim(dims)?;
+    centred.broadcast_div(&(var + eps)?.sqrt()?)
 }
 
 /// [`crate::ops::linear_2d`] on any device: `x Wᵀ + b`.

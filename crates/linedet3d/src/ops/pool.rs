@@ -229,11 +229,10 @@ pub fn max_pool2d_3x3_s2_p1(x: &Tensor) -> Result<Tensor> {
     if !super::generic::takes_fast_path(x) {
         return super::generic::max_pool2d_3x3_s2_p1(x);
     }
-    if !matches!(x.dtype(), DType::F32 | DType::F64) || !x.device().is_cpu() {
+    if !matches!(x.dtype(), DType::F32 | DType::F64) {
         bail!(
-            "max_pool2d: input must be an f32 CPU tensor, got {:?} on {:?}",
-            x.dtype(),
-            x.device()
+            "max_pool2d: input must be an f32 or f64 tensor, got {:?}",
+            x.dtype()
         );
     }
     x.contiguous()?.apply_op1(MaxPool { k: 3, s: 2, p: 1 })
