@@ -424,6 +424,26 @@ pub fn robust_cost(
     )
 }
 
+/// The side (+x, -x, +y, -y: 0..4) of the posed top that `seg` runs along (within
+/// `angle_tolerance_deg`) and lies within `gate_mm` of (endpoints' RMS distance to the side
+/// line, in-plane and height), the nearest such; `None` when there is none.
+pub fn side_of(
+    seg: &Segment3,
+    pose: &Pose,
+    top_mm: [f64; 2],
+    height_mm: f64,
+    angle_tolerance_deg: f64,
+    gate_mm: f64,
+) -> Option<usize> {
+    let c = [Weighted {
+        seg: *seg,
+        weight: 1.0,
+    }];
+    let half = [top_mm[0] / 2.0, top_mm[1] / 2.0];
+    let cos_tol = angle_tolerance_deg.to_radians().cos();
+    assign(&c, pose, half, height_mm / 2.0, cos_tol, gate_mm)[0]
+}
+
 /// The distance of endpoint `k` from its side line.
 fn d_of(r: &[f64], k: usize) -> f64 {
     let (a, b) = (r[PER_END * k], r[PER_END * k + 1]);

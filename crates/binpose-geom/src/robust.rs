@@ -637,9 +637,13 @@ pub fn robust_pose_from_segments(
     // The consensus fit stands when its gates passed with at least
     // [`CONSENSUS_MIN_INLIERS`] segments on the rectangle: then it is precise, and refitting it
     // lost accuracy among distractors (`tests/robust.rs`). On fewer (noisy segments, where the
-    // gates leave two) it is often a wrong rectangle, and the hypotheses below decide.
+    // gates leave two) it is often a wrong rectangle, and the hypotheses below decide. So do
+    // they when one of the four best segments missed the gates but lies along a side of the
+    // consensus rectangle (within [`FOURTH_SIDE_GATE_MM`]): a side seen centimetres off (the
+    // network's segments) still halves the error of the centre along its axis, which the
+    // consensus fit would place from the opposite side and the size alone.
     if let Ok(fit) = &consensus {
-        if fit.inliers.len() >= CONSENSUS_MIN_INLIERS {
+        if fit.inliers.len() >= CONSENSUS_MIN_INLIERS && !near_miss(&all, fit, bin_height_mm) {
             return Ok(fit.clone());
         }
     }
@@ -709,6 +713,28 @@ pub fn robust_pose_from_segments(
 
 /// Fewest segments on the consensus rectangle for it to stand without competition.
 pub const CONSENSUS_MIN_INLIERS: usize = 3;
+
+/// A segment of the four best that is not on the consensus rectangle but runs along one of
+/// its sides within this distance (endpoints' RMS, mm) sends the fit to the hypotheses.
+pub const FOURTH_SIDE_GATE_MM: f64 = 50.0;
+
+/// Whether one of the four best candidates missed the consensus fit's gates yet lies along a
+/// side of its rectangle (within 30 degrees and [`FOURTH_SIDE_GATE_MM`]).
+fn near_miss(all: &[Cand], fit: &RobustFit, bin_height_mm: f64) -> bool {
+    fit.inliers.len() < crate::PAPER_SEGMENTS
+        && all.iter().take(crate::PAPER_SEGMENTS).any(|c| {
+            !fit.inliers.contains(&c.index)
+                && crate::rectfit::side_of(
+                    &c.seg,
+                    &fit.pose,
+                    fit.top_size_mm,
+                    bin_height_mm,
+                    RectFitConfig::default().angle_tolerance_deg,
+                    FOURTH_SIDE_GATE_MM,
+                )
+                .is_some()
+        })
+}
 
 /// The shared input checks of the solvers.
 fn check_inputs(

@@ -202,30 +202,85 @@ fn jitter(t: &Trial, mm: f64, rng: &mut impl rand::Rng) -> Vec<Segment3> {
         .collect()
 }
 
-/// Four edges each 30 mm off (the consensus gates reject most such sets): never a failure,
-/// the mean rotation error no worse than the paper's procedure and the mean translation error
-/// within 5% of it (measured: 10.96 mm against 10.58, 3.25 deg against 3.61).
-#[test]
-fn noisy_edges_never_fail_and_match_the_paper() {
+/// The paper's procedure and the robust solver (size given) on `trials` clean trials of
+/// `seed`, each trial's segments and scores made by `corrupt`: their tallies.
+fn paper_and_robust(
+    seed: u64,
+    trials: usize,
+    mut corrupt: impl FnMut(&Trial, &mut rand_chacha::ChaCha8Rng) -> (Vec<Segment3>, Vec<f64>),
+) -> (Tally, Tally) {
     let cfg = RobustConfig::default();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let (mut paper, mut robust) = (Vec::new(), Vec::new());
-    for _ in 0..150 {
+    for _ in 0..trials {
         let t = make_trial(&mut rng, Scenario::Clean, 0.0);
-        let segs = jitter(&t, 30.0, &mut rng);
-        let scores = [0.9, 0.85, 0.8, 0.75];
+        let (segs, scores) = corrupt(&t, &mut rng);
         paper.push(
             pose_from_segments(&segs, &scores, t.dims.height_mm)
                 .ok()
                 .map(|p| pose_error(&p, &t.pose)),
         );
-        let fit = robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg).unwrap();
-        robust.push(Some(pose_error(&fit.pose, &t.pose)));
+        robust.push(
+            robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg)
+                .ok()
+                .map(|f| pose_error(&f.pose, &t.pose)),
+        );
     }
-    let (p, r) = (tally(&paper), tally(&robust));
+    (tally(&paper), tally(&robust))
+}
+
+/// Four edges each 30 mm off (the consensus gates reject most such sets): never a failure,
+/// the mean rotation error no worse than the paper's procedure and the mean translation error
+/// within 5% of it (measured: 10.65 mm against 10.58, 3.21 deg against 3.61).
+#[test]
+fn noisy_edges_never_fail_and_match_the_paper() {
+    let (p, r) = paper_and_robust(21, 150, |t, rng| {
+        (jitter(t, 30.0, rng), vec![0.9, 0.85, 0.8, 0.75])
+    });
     assert_eq!(r.failures, 0);
     assert!(
         r.mean_te_mm <= 1.05 * p.mean_te_mm && r.mean_re_deg <= p.mean_re_deg,
+        "robust {r:?} vs paper {p:?}"
+    );
+}
+
+/// The top's four side lines each moved across by up to 25 mm (a weak detector's edges are
+/// whole lines off, not jittered ends), the segments running between the moved lines'
+/// corners: the consensus gates (15 mm) keep two to four sides, and a consensus of three
+/// would place the centre along the fourth side's axis from the opposite side alone. With the
+/// fourth side near its place the hypotheses decide, using both: the mean translation error
+/// within 3% of the paper's procedure (which averages the corners) and the median rotation
+/// error no worse (measured: 13.73 mm against 13.49, 0.159 deg against 0.178; with every
+/// consensus of three standing, as before, 15.52 mm: this test fails).
+#[test]
+fn sides_off_as_a_whole_use_all_four() {
+    let (p, r) = paper_and_robust(23, 200, |t, rng| {
+        let (hl, hw, z) = (
+            t.dims.length_mm / 2.0,
+            t.dims.width_mm / 2.0,
+            t.dims.height_mm / 2.0,
+        );
+        let off: Vec<f64> = (0..4).map(|_| rng.random_range(-25.0..25.0)).collect();
+        let (xp, xm, yp, ym) = (hl + off[0], -(hl + off[1]), hw + off[2], -(hw + off[3]));
+        let iso = t.pose.isometry();
+        let mut corner = |x: f64, y: f64| {
+            let mut q = Point3::new(x, y, z);
+            for v in q.coords.iter_mut() {
+                *v += rng.random_range(-2.0..2.0);
+            }
+            iso * q
+        };
+        let segs = vec![
+            Segment3::new(corner(xp, ym), corner(xp, yp)),
+            Segment3::new(corner(xm, ym), corner(xm, yp)),
+            Segment3::new(corner(xm, yp), corner(xp, yp)),
+            Segment3::new(corner(xm, ym), corner(xp, ym)),
+        ];
+        (segs, t.scores.clone())
+    });
+    assert_eq!(r.failures, 0);
+    assert!(
+        r.mean_te_mm <= 1.03 * p.mean_te_mm && r.median_re_deg <= p.median_re_deg,
         "robust {r:?} vs paper {p:?}"
     );
 }
