@@ -244,7 +244,7 @@ pub(crate) fn is_valid(p: &[f32; 3]) -> bool {
 }
 
 /// Every `stride`-th valid point, at most `max` (a stride chosen from the valid count).
-fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
+pub(crate) fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
     let max = max.max(1);
     // Stride from the total count (cheap); a second, exact pass only when missing points make
     // the first one keep too few.

@@ -11,7 +11,17 @@
 //!    robust line through those edges gives the side's offset; opposite offsets give the size
 //!    and the centre along that axis. Bands shrink from [`MEASURE_BANDS_MM`]'s first to its
 //!    last value.
-//! 2. **Refine.** [`refine_pose`] with the measured size.
+//! 2. **Refine.** [`refine_pose`] with the measured size, on a coarse stride of the scan
+//!    ([`RefineConfig::max_points`]); the best-scoring round's pose and size are refined once
+//!    at full resolution at the end.
+//!
+//! When that fit is weak ([`RefineConfig::is_weak`]), the rounds run again from the start
+//! as it is (not refined under the guessed top, which can slide a start a centimetre off a
+//! decimetre away) and from the guess shrunk by [`SHRUNK_GUESS`] (a guess too long puts the
+//! posed sides beyond the rim's edge, where a flange at the rim's height joins the rim's run
+//! and the top settles too wide, with the plane tilted onto the flange); a result replaces
+//! the first one when it measured more axes or, both axes measured on both, scores higher
+//! (the shrunk one only with both axes measured).
 //!
 //! An axis is measured only when both of its sides are seen: a side whose edge samples touch
 //! the image's frame (the frame cuts the rim there, see the `image_width` argument) or with
@@ -26,7 +36,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::paper::top_k_by_score;
 use crate::refine::{
-    fit_side_line, is_valid, refine_pose, Geometry, RefineConfig, Refinement, SideBins, ToBin,
+    fit_side_line, is_valid, refine_pose, subsample, Geometry, RefineConfig, Refinement, SideBins,
+    ToBin,
 };
 use crate::{BinDimensions, GeomError, Pose, Segment3};
 
@@ -45,6 +56,10 @@ pub const MEASURE_PLANE_FRACTION: f64 = 1.0;
 
 /// At most this many points are used by the measurement (a 2D stride over the image).
 const MEASURE_MAX_POINTS: usize = 200_000;
+
+/// The second guess of a weak measurement, as a fraction of the first (chosen on the
+/// validation split: 0.9 and 0.95 alike, 0.85 worse).
+pub const SHRUNK_GUESS: f64 = 0.9;
 
 /// Measure-and-refine rounds at most.
 const ROUNDS: usize = 4;
@@ -302,6 +317,71 @@ fn measure(
     (pose, half, measured)
 }
 
+/// One round's refinement, bin and measured axes.
+type Round = (Refinement, BinDimensions, [bool; 2]);
+
+/// Whether `a` replaces `b`: more axes measured; with both measured on both, a higher
+/// score; otherwise (an axis not measured on both) `a` when it is the `later` round of the
+/// same beginning. Scores say nothing between tops that differ along an axis not measured:
+/// that axis keeps its guess, and a shorter guess along a side out of view scores higher for
+/// covering more of the outline in view.
+fn replaces(a: &Round, b: &Round, later: bool) -> bool {
+    let n = |r: &Round| r.2.iter().filter(|m| **m).count();
+    match n(a).cmp(&n(b)) {
+        std::cmp::Ordering::Greater => true,
+        std::cmp::Ordering::Less => false,
+        std::cmp::Ordering::Equal if n(a) == 2 => a.0.fit.score > b.0.fit.score,
+        std::cmp::Ordering::Equal => later,
+    }
+}
+
+/// Measure-and-refine rounds (see the module docs) from the refinement `r` of the guessed
+/// bin: the round that is best by [`replaces`], with its bin and which axes
+/// it measured.
+fn measure_rounds(
+    pts: &[Sample],
+    coarse: &[[f32; 3]],
+    mut r: Refinement,
+    guess: &BinDimensions,
+    quick: &RefineConfig,
+) -> Result<Round, GeomError> {
+    let height = guess.height_mm;
+    let mut bin = *guess;
+    let mut best: Option<Round> = None;
+    for _ in 0..ROUNDS {
+        let half = [bin.length_mm / 2.0, bin.width_mm / 2.0];
+        let (pose, new_half, mut measured) = measure(pts, &r.pose, half, height, quick);
+        let change = 2.0
+            * (new_half[0] - half[0])
+                .abs()
+                .max((new_half[1] - half[1]).abs());
+        // Keep the long side on x (`BinDimensions` orders length >= width).
+        let (pose, new_half) = if new_half[1] > new_half[0] {
+            let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+            measured.swap(0, 1);
+            (
+                Pose::new(pose.rotation * rz, pose.translation_mm),
+                [new_half[1], new_half[0]],
+            )
+        } else {
+            (pose, new_half)
+        };
+        bin = BinDimensions::new(2.0 * new_half[0], 2.0 * new_half[1], height)?;
+        r = refine_pose(coarse, &pose, &bin, quick)?;
+        // A later round can drift (a flange at the rim's height joins the rim's run once a
+        // posed side lies beyond the rim's edge): with both axes measured, the best-scoring
+        // round is kept.
+        let round = (r, bin, measured);
+        if best.as_ref().is_none_or(|b| replaces(&round, b, true)) {
+            best = Some(round);
+        }
+        if change < SETTLED_MM {
+            break;
+        }
+    }
+    Ok(best.unwrap_or((r, bin, [false; 2])))
+}
+
 /// Refines a pose and the bin's top size together (see the module docs): `guess` is the bin
 /// with the height the user gave and a guessed top (length along the start's x axis);
 /// `image_width` is the scan's width when `points` is a row-major structured cloud (0 if not),
@@ -316,43 +396,95 @@ pub fn refine_pose_free_size(
     guess: &BinDimensions,
     cfg: &RefineConfig,
 ) -> Result<FreeSizeRefinement, GeomError> {
-    let height = guess.height_mm;
+    refine_pose_free_size_with(
+        points,
+        image_width,
+        initial,
+        guess,
+        cfg,
+        &FreeSizeOptions::default(),
+    )
+}
+
+/// Options of [`refine_pose_free_size_with`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FreeSizeOptions {
+    /// Run the rounds again from the start as it is and from a shrunk guess when the fit is
+    /// weak (see the module docs). A caller with several starts can leave them to the case
+    /// where the best of its starts is weak.
+    pub retry_weak: bool,
+}
+
+impl Default for FreeSizeOptions {
+    fn default() -> Self {
+        Self { retry_weak: true }
+    }
+}
+
+/// [`refine_pose_free_size`] with [`FreeSizeOptions`].
+pub fn refine_pose_free_size_with(
+    points: &[[f32; 3]],
+    image_width: usize,
+    initial: &Pose,
+    guess: &BinDimensions,
+    cfg: &RefineConfig,
+    opts: &FreeSizeOptions,
+) -> Result<FreeSizeRefinement, GeomError> {
     let pts = measurement_points(points, image_width);
-    let mut bin = *guess;
     // No search for weak fits in any round: under a wrong top every fit is weak, and the
     // search (hundreds of milliseconds) would chase the size error; the caller refines the
     // measured bin with the search afterwards when it needs it.
     let quick = cfg.without_search();
-    let mut r = refine_pose(points, initial, &bin, &quick)?;
-    let mut measured = [false; 2];
-    for _ in 0..ROUNDS {
-        let half = [bin.length_mm / 2.0, bin.width_mm / 2.0];
-        let (pose, new_half, m) = measure(&pts, &r.pose, half, height, cfg);
-        measured = m;
-        let change = 2.0
-            * (new_half[0] - half[0])
-                .abs()
-                .max((new_half[1] - half[1]).abs());
-        // Keep the long side on x (`BinDimensions` orders length >= width).
-        let (pose, new_half, swapped) = if new_half[1] > new_half[0] {
-            let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
-            (
-                Pose::new(pose.rotation * rz, pose.translation_mm),
-                [new_half[1], new_half[0]],
-                true,
-            )
-        } else {
-            (pose, new_half, false)
-        };
-        if swapped {
-            measured.swap(0, 1);
-        }
-        bin = BinDimensions::new(2.0 * new_half[0], 2.0 * new_half[1], height)?;
-        r = refine_pose(points, &pose, &bin, &quick)?;
-        if change < SETTLED_MM {
-            break;
+    // The start is refined at full resolution (on a coarse stride, a weak start among
+    // neighbours ended elsewhere); the rounds then refine on a coarse stride of the scan (the
+    // measurement has its own, denser points; the pose between rounds only places the
+    // bands), and the measured bin is refined once at full resolution at the end. (Every
+    // round at full resolution cost about 0.1 s of a 2064 x 1544 scan's height-only
+    // prediction.)
+    let coarse = subsample(points, cfg.max_points);
+    let start = refine_pose(points, initial, guess, &quick)?;
+    let unrefined = Refinement {
+        pose: *initial,
+        start_pose: *initial,
+        fit: start.start_fit,
+        start_fit: start.start_fit,
+        improved: false,
+        hypothesis: 0,
+    };
+    let mut best = measure_rounds(&pts, &coarse, start, guess, &quick)?;
+    // When that fit is weak, two more beginnings, each taken when it `replaces` the result:
+    // 1. the start measured as it is: refined under a wrong top, a start a centimetre off can
+    //    slide a decimetre away before the first measurement;
+    let retry = |best: &Round| opts.retry_weak && cfg.is_weak(&best.0.fit);
+    if retry(&best) {
+        if let Ok(t) = measure_rounds(&pts, &coarse, unrefined, guess, &quick) {
+            if replaces(&t, &best, false) {
+                best = t;
+            }
         }
     }
+    // 2. the guess shrunk by [`SHRUNK_GUESS`]: a guess too long puts the posed sides beyond
+    //    the rim's edge, where a flange at the rim's height joins the rim's run and the top
+    //    settles too wide (with the plane tilted onto the flange); a shrunk one's sides lie on
+    //    the rim. Taken only with both axes measured: an axis not measured would keep the
+    //    shrunk guess (the guess is all there is along a side out of view, and a shorter one
+    //    scores higher there for covering more of the outline in view).
+    if retry(&best) {
+        let small = BinDimensions::new(
+            guess.length_mm * SHRUNK_GUESS,
+            guess.width_mm * SHRUNK_GUESS,
+            guess.height_mm,
+        )?;
+        let shrunk = refine_pose(points, initial, &small, &quick)
+            .and_then(|st| measure_rounds(&pts, &coarse, st, &small, &quick));
+        if let Ok(t) = shrunk {
+            if t.2 == [true, true] && replaces(&t, &best, false) {
+                best = t;
+            }
+        }
+    }
+    let (r, bin, measured) = best;
+    let r = refine_pose(points, &r.pose, &bin, &quick)?;
     Ok(FreeSizeRefinement {
         refinement: r,
         top: TopSizeEstimate {

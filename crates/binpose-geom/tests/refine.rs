@@ -301,9 +301,9 @@ fn structured(
 }
 
 /// The frame cuts the bin's +x side: with the image layout that axis is not measured; its
-/// cut side keeps the guessed place where the guess reaches past the rim in view, and is
-/// pushed out to the end of the rim in view where it does not; the other axis is measured,
-/// and the pose is still right.
+/// cut side lies between the end of the rim in view and the guess where the guess reaches
+/// past the rim in view, and is pushed out to the end of the rim in view where it does not;
+/// the other axis is measured, and the pose is still right.
 #[test]
 fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
     let gt = truth();
@@ -331,11 +331,18 @@ fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
     };
     let (cloud, width) = structured(&pts, f, (w, h), cols, rows);
     let cfg = RefineConfig::default();
-    // The guess (620: +-310) reaches past the rim in view (x = -300 to +180): kept.
+    // The guess (620: +-310) reaches past the rim in view (x = -300 to +180, farther out on
+    // some rows): the cut side stays between the end of the rim in view and the guess (the
+    // fit is weak, so the rounds also run from the guess shrunk by a tenth, whose cut side is
+    // pushed out to the rim's end in view: that one wins on the score).
     let bin_guess = BinDimensions::new(620.0, 380.0, 250.0).unwrap();
     let out = refine_pose_free_size(&cloud, width, &gt, &bin_guess, &cfg).unwrap();
     assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
-    assert!((out.top.length_mm - 620.0).abs() < 1.0, "{:?}", out.top);
+    assert!(
+        out.top.length_mm > 595.0 && out.top.length_mm < 621.0,
+        "{:?}",
+        out.top
+    );
     assert!((out.top.width_mm - 400.0).abs() < 4.0, "{:?}", out.top);
     let (_, er) = errors(&gt, &out.refinement.pose);
     assert!(er < 1.0, "{er} deg");

@@ -8,7 +8,7 @@ use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
 use binpose_geom::refine::{refine_pose, score_pose, FitQuality, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
-use binpose_geom::topsize::{refine_pose_free_size, top_guess_from_segments};
+use binpose_geom::topsize::{refine_pose_free_size_with, top_guess_from_segments, FreeSizeOptions};
 use binpose_geom::BinDimensions;
 use binpose_geom::{pose_from_segments, Pose, Segment3};
 use candle_core::{Device, Tensor};
@@ -850,7 +850,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                         .chain(starts.iter().copied())
                         .map(|p| (p, bin))
                         .collect();
-                    match (given, refine_measured(cloud, &from, &starts, &cfg)) {
+                    match (given, refine_measured(cloud, &from, &starts, Some(t), &cfg)) {
                         (Ok(g), Ok(m)) if m.0.fit.score <= g.fit.score => (g, t, TopSource::Given),
                         (Ok(g), Err(_)) => (g, t, TopSource::Given),
                         (_, Ok(m)) => m,
@@ -872,7 +872,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                     Ok((*p, BinDimensions::new(l, w, size.height_mm)?))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            match refine_measured(cloud, &from, &starts, &cfg) {
+            match refine_measured(cloud, &from, &starts, None, &cfg) {
                 Ok(m) => m,
                 // No rim near any start (the measurement does not search): the guessed top
                 // with the quarter turns and the wide search of weak fits finds one first.
@@ -881,7 +881,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                     let Ok(found) = refine_known_size(cloud, starts.clone(), &bin, &cfg) else {
                         return Err(e);
                     };
-                    refine_measured(cloud, &[(found.pose, bin)], &starts, &cfg)?
+                    refine_measured(cloud, &[(found.pose, bin)], &starts, None, &cfg)?
                 }
             }
         }
@@ -910,15 +910,32 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
 
 /// The top measured on the scan from each of `from` (a start and its guessed bin, length on
 /// the start's x), then the pose refined with the best measured top from it and `starts`:
-/// the refinement, the top and its source.
+/// the refinement, the top and its source. With the user's `given` top, an axis the scan
+/// did not measure (a side out of view) keeps the given size: a one-sided measurement places
+/// only one side, and the other keeps its start's place, which is the start's error.
 fn refine_measured(
     cloud: &StructuredCloud,
     from: &[(Pose, BinDimensions)],
     starts: &[Pose],
+    given: Option<[f64; 2]>,
     cfg: &RefineConfig,
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
     let free = refine_free_size(cloud, from, cfg)?;
-    let bin = free.bin;
+    let bin = match given {
+        Some(t) if free.top.measured != [true, true] => {
+            let (long, short) = (t[0].max(t[1]), t[0].min(t[1]));
+            let [ml, mw] = free.top.measured;
+            let l = if ml { free.bin.length_mm } else { long };
+            let w = if mw { free.bin.width_mm } else { short };
+            // (The measured length runs along the pose's x: keep that order.)
+            if l >= w {
+                BinDimensions::new(l, w, free.bin.height_mm)?
+            } else {
+                free.bin
+            }
+        }
+        _ => free.bin,
+    };
     let again: Vec<Pose> = std::iter::once(free.refinement.pose)
         .chain(starts.iter().copied())
         .collect();
@@ -949,10 +966,30 @@ fn refine_free_size(
     from: &[(Pose, BinDimensions)],
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
-    // (The free-size rounds never search around weak fits.)
+    // (The free-size rounds never search around weak fits.) Each start without the retries
+    // of a weak fit first; only when the best of them is weak, every start with them (on
+    // validation, height only: 0.15 cm / 0.06 deg with the retries per start, 0.16 / 0.09
+    // this way, and a 2064 x 1544 scan whose paper start is weak 0.1 s faster).
+    let opts = |retry_weak| FreeSizeOptions { retry_weak };
+    let best = best_free_size(cloud, from, cfg, &opts(false));
+    match &best {
+        Ok(b) if !cfg.is_weak(&b.refinement.fit) => best,
+        _ => best_free_size(cloud, from, cfg, &opts(true)),
+    }
+}
+
+/// The best-scoring free-size refinement of `from`'s starts.
+fn best_free_size(
+    cloud: &StructuredCloud,
+    from: &[(Pose, BinDimensions)],
+    cfg: &RefineConfig,
+    opts: &FreeSizeOptions,
+) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
     let runs: Vec<_> = from
         .par_iter()
-        .map(|(s, guess)| refine_pose_free_size(cloud.points(), cloud.width(), s, guess, cfg))
+        .map(|(s, guess)| {
+            refine_pose_free_size_with(cloud.points(), cloud.width(), s, guess, cfg, opts)
+        })
         .collect();
     let mut last_err = None;
     let mut best: Option<binpose_geom::topsize::FreeSizeRefinement> = None;
