@@ -936,17 +936,21 @@ fn refine_measured(
         }
         _ => free.bin,
     };
-    let again: Vec<Pose> = std::iter::once(free.refinement.pose)
-        .chain(starts.iter().copied())
-        .collect();
-    // With one axis kept at the segments' guess (a side out of view), the top is too long or
-    // short along it, and a quarter-turned start can outscore the measured orientation (on
-    // validation scans whose frame cut a side): the measured one and the starts as they are.
+    // With both axes measured, the measured pose and its quarter turn: the starts were each
+    // measured and refined already; refining them again with the measured top changed the
+    // validation split's means by less than 0.005 cm / 0.005 deg (height only, nominal
+    // sizes; one or two scans moved 0.5-0.6 mm) while it took about 0.03 s of a 2064 x 1544
+    // scan's height-only prediction. With one axis kept at the segments' guess (a side out of
+    // view), the top is too long or short along it, and a quarter-turned start can outscore
+    // the measured orientation (on validation scans whose frame cut a side): the measured one
+    // and the starts as they are.
     let m = free.top.measured;
-    let turns = if m[0] && m[1] {
-        QuarterTurns::Tried
+    let (again, turns) = if m[0] && m[1] {
+        (vec![free.refinement.pose], QuarterTurns::Tried)
     } else {
-        QuarterTurns::Not
+        let mut again = vec![free.refinement.pose];
+        again.extend(starts.iter().copied());
+        (again, QuarterTurns::Not)
     };
     let r = refine_known_size_with(cloud, again, &bin, cfg, turns)?;
     Ok((
