@@ -588,10 +588,11 @@ const SUPPORT_TIE_REL: f64 = 1e-6;
 ///   [`crate::topsize::top_guess_from_segments`]); an axis no pair of opposite sides
 ///   constrains keeps the guess. Give the size whenever known.
 ///
-/// The hypotheses (the consensus fit of [`consensus_pose_from_segments`] when it has one, the
-/// paper's closed form on the four best candidates and on each three of them, each also turned
-/// 90 degrees) are each fitted by [`crate::rectfit::fit_rectangle`]; the lowest robust cost
-/// wins. Never fails with two or more non-degenerate segments: the errors are those of
+/// The consensus fit of [`consensus_pose_from_segments`] is returned when it holds at least
+/// [`CONSENSUS_MIN_INLIERS`] segments and none of the four best others lies along one of its
+/// sides (within [`FOURTH_SIDE_GATE_MM`]). Otherwise the hypotheses (the paper's closed form on
+/// the four best candidates and on each three of them, each also turned 90 degrees) are each
+/// fitted by [`crate::rectfit::fit_rectangle`]; the lowest robust cost wins. Never fails with two or more non-degenerate segments: the errors are those of
 /// [`crate::pose_from_segments`] for bad input (fewer than 2 usable segments, non-finite
 /// values, a bad height or size).
 pub fn robust_pose_from_segments(

@@ -12,8 +12,8 @@
 //!    and the centre along that axis. Bands shrink from [`MEASURE_BANDS_MM`]'s first to its
 //!    last value.
 //! 2. **Refine.** [`refine_pose`] with the measured size, on a coarse stride of the scan
-//!    ([`RefineConfig::max_points`]); the best-scoring round's pose and size are refined once
-//!    at full resolution at the end.
+//!    ([`RefineConfig::max_points`]); the best round (more axes measured; both measured: the
+//!    higher score; else the later round) is refined once at full resolution at the end.
 //!
 //! When that fit is weak ([`RefineConfig::is_weak`]), the rounds run again from the start
 //! as it is (not refined under the guessed top, which can slide a start a centimetre off a
@@ -387,8 +387,9 @@ fn measure_rounds(
 /// `image_width` is the scan's width when `points` is a row-major structured cloud (0 if not),
 /// which lets a side cut by the image's frame keep the guess instead of shrinking to the frame.
 ///
-/// The rounds skip the refinement's search of weak fits (`cfg.min_coverage` and
-/// `cfg.min_score` are ignored). Errors as [`refine_pose`].
+/// The rounds skip the refinement's search of weak fits; `cfg.min_coverage` and
+/// `cfg.min_score` decide only whether a fit is weak enough for the retries of the module
+/// docs. Errors as [`refine_pose`].
 pub fn refine_pose_free_size(
     points: &[[f32; 3]],
     image_width: usize,
@@ -451,6 +452,9 @@ pub fn refine_pose_free_size_with(
         improved: false,
         hypothesis: 0,
     };
+    // (The retries are decided and compared on the coarse rounds' fits. Deciding them on
+    // full-resolution refits of each beginning changed no validation figure and turned one
+    // dark stress view 1.6 cm off into a pose flagged reliable, at a score of 0.701.)
     let mut best = measure_rounds(&pts, &coarse, start, guess, &quick)?;
     // When that fit is weak, two more beginnings, each taken when it `replaces` the result:
     // 1. the start measured as it is: refined under a wrong top, a start a centimetre off can

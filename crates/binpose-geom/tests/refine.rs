@@ -333,8 +333,7 @@ fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
     let cfg = RefineConfig::default();
     // The guess (620: +-310) reaches past the rim in view (x = -300 to +180, farther out on
     // some rows): the cut side stays between the end of the rim in view and the guess (the
-    // fit is weak, so the rounds also run from the guess shrunk by a tenth, whose cut side is
-    // pushed out to the rim's end in view: that one wins on the score).
+    // rounds' refinements can move it in to the rim's end in view: 600 here).
     let bin_guess = BinDimensions::new(620.0, 380.0, 250.0).unwrap();
     let out = refine_pose_free_size(&cloud, width, &gt, &bin_guess, &cfg).unwrap();
     assert_eq!(out.top.measured, [false, true], "{:?}", out.top);

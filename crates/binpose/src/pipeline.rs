@@ -109,8 +109,8 @@ pub enum TopSource {
     /// The user's (or the catalog's).
     Given,
     /// Estimated on the scan by the refinement (see `binpose_geom::topsize`); `measured` says
-    /// which of length and width were measured between two opposite rim edges (the other
-    /// kept the segments' guess: a side out of view).
+    /// which of length and width were measured between two opposite rim edges (the other, a
+    /// side out of view, kept the given size when one was given, else the segments' guess).
     Scan {
         /// Length, width measured on the scan.
         measured: [bool; 2],
@@ -909,7 +909,8 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
 }
 
 /// The top measured on the scan from each of `from` (a start and its guessed bin, length on
-/// the start's x), then the pose refined with the best measured top from it and `starts`:
+/// the start's x), then the pose refined with the best measured top (from the measured pose
+/// and its quarter turn when both axes were measured, else from it and `starts` as they are):
 /// the refinement, the top and its source. With the user's `given` top, an axis the scan
 /// did not measure (a side out of view) keeps the given size: a one-sided measurement places
 /// only one side, and the other keeps its start's place, which is the start's error.
@@ -921,17 +922,34 @@ fn refine_measured(
     cfg: &RefineConfig,
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
     let free = refine_free_size(cloud, from, cfg)?;
+    let mut measured = free.top.measured;
+    let mut pose = free.refinement.pose;
     let bin = match given {
-        Some(t) if free.top.measured != [true, true] => {
+        Some(t) if measured != [true, true] => {
+            // A measured axis plays the given side nearer its measure; the other axis takes
+            // the other given side. (With neither measured, the given top as the guess laid it,
+            // length on x.)
             let (long, short) = (t[0].max(t[1]), t[0].min(t[1]));
-            let [ml, mw] = free.top.measured;
-            let l = if ml { free.bin.length_mm } else { long };
-            let w = if mw { free.bin.width_mm } else { short };
-            // (The measured length runs along the pose's x: keep that order.)
-            if l >= w {
-                BinDimensions::new(l, w, free.bin.height_mm)?
+            let m = [free.bin.length_mm, free.bin.width_mm];
+            let other = |v: f64| {
+                if (v - long).abs() <= (v - short).abs() {
+                    short
+                } else {
+                    long
+                }
+            };
+            let sizes = match measured {
+                [true, false] => [m[0], other(m[0])],
+                [false, true] => [other(m[1]), m[1]],
+                _ => [long, short],
+            };
+            if sizes[0] >= sizes[1] {
+                BinDimensions::new(sizes[0], sizes[1], free.bin.height_mm)?
             } else {
-                free.bin
+                // The length runs along the pose's y: turn it so that it runs along x.
+                pose = quarter_turned(&pose);
+                measured.swap(0, 1);
+                BinDimensions::new(sizes[1], sizes[0], free.bin.height_mm)?
             }
         }
         _ => free.bin,
@@ -944,11 +962,10 @@ fn refine_measured(
     // view), the top is too long or short along it, and a quarter-turned start can outscore
     // the measured orientation (on validation scans whose frame cut a side): the measured one
     // and the starts as they are.
-    let m = free.top.measured;
-    let (again, turns) = if m[0] && m[1] {
-        (vec![free.refinement.pose], QuarterTurns::Tried)
+    let (again, turns) = if measured == [true, true] {
+        (vec![pose], QuarterTurns::Tried)
     } else {
-        let mut again = vec![free.refinement.pose];
+        let mut again = vec![pose];
         again.extend(starts.iter().copied());
         (again, QuarterTurns::Not)
     };
@@ -956,9 +973,7 @@ fn refine_measured(
     Ok((
         r,
         [bin.length_mm, bin.width_mm],
-        TopSource::Scan {
-            measured: free.top.measured,
-        },
+        TopSource::Scan { measured },
     ))
 }
 

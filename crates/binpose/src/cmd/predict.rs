@@ -324,12 +324,12 @@ fn print_prediction(p: &Prediction) -> Result<()> {
                     if measured[0] {
                         "measured"
                     } else {
-                        "from the segments"
+                        "not measured: a side out of view"
                     },
                     if measured[1] {
                         "measured"
                     } else {
-                        "from the segments"
+                        "not measured: a side out of view"
                     }
                 ),
                 TopSource::Segments => "estimated from the segments".to_string(),
