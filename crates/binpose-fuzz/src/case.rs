@@ -271,14 +271,16 @@ impl Case {
                 cmd.stdout(std::fs::OpenOptions::new().write(true).open("/dev/full")?);
             }
             StdoutKind::ClosedPipe => {
-                cmd.stdout(Stdio::piped());
+                // The read end closed before the child starts: every write fails, whatever
+                // the scheduling (dropping the read end after the spawn raced a fast child on
+                // a loaded machine, which then wrote into the pipe's buffer and exited 0).
+                let (reader, writer) = std::io::pipe().context("creating a pipe")?;
+                drop(reader);
+                cmd.stdout(writer);
             }
         }
         let start = Instant::now();
         let mut child = cmd.spawn().context("starting binpose")?;
-        if self.spec.stdout == StdoutKind::ClosedPipe {
-            drop(child.stdout.take());
-        }
         let mut timed_out = false;
         let status = loop {
             if let Some(s) = child.try_wait()? {
