@@ -188,6 +188,13 @@ impl Pose {
         Pose::new(Rotation3::from_matrix_unchecked(m), self.translation_mm)
     }
 
+    /// The same origin turned by 90 degrees about the bin's own z axis: length and width swap
+    /// places (the other side assignment of a rectangle).
+    pub fn quarter_turned(&self) -> Pose {
+        let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+        Pose::new(self.rotation * rz, self.translation_mm)
+    }
+
     /// The bin's axes in camera coordinates: `(x, y, z)` = the rotation's columns.
     pub fn axes(&self) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
         let m = self.rotation.matrix();

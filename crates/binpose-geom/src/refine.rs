@@ -988,8 +988,7 @@ pub fn refine_pose(
 
     let mut hypotheses = vec![*initial];
     if (geo.half_l - geo.half_w) / geo.half_l < cfg.square_ratio {
-        let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
-        hypotheses.push(Pose::new(initial.rotation * rz, initial.translation_mm));
+        hypotheses.push(initial.quarter_turned());
     }
     let mut best: Option<(usize, Pose, FitQuality)> = None;
     let mut results: Vec<(usize, Pose, FitQuality)> = Vec::new();

@@ -592,9 +592,9 @@ const SUPPORT_TIE_REL: f64 = 1e-6;
 /// [`CONSENSUS_MIN_INLIERS`] segments and none of the four best others lies along one of its
 /// sides (within [`FOURTH_SIDE_GATE_MM`]). Otherwise the hypotheses (the paper's closed form on
 /// the four best candidates and on each three of them, each also turned 90 degrees) are each
-/// fitted by [`crate::rectfit::fit_rectangle`]; the lowest robust cost wins. Never fails with two or more non-degenerate segments: the errors are those of
-/// [`crate::pose_from_segments`] for bad input (fewer than 2 usable segments, non-finite
-/// values, a bad height or size).
+/// fitted by [`crate::rectfit::fit_rectangle`]; the lowest robust cost wins. Never fails with
+/// two or more non-degenerate segments: the errors are those of [`crate::pose_from_segments`]
+/// for bad input (fewer than 2 usable segments, non-finite values, a bad height or size).
 pub fn robust_pose_from_segments(
     segments: &[Segment3],
     scores: &[f64],
@@ -662,7 +662,6 @@ pub fn robust_pose_from_segments(
             starts.push((p, crate::topsize::top_guess_from_segments(&p, &ss, &sw)));
         }
     }
-    let quarter = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
     let rect_cfg = RectFitConfig {
         angle_tolerance_deg: config
             .angle_tolerance_deg
@@ -678,10 +677,7 @@ pub fn robust_pose_from_segments(
     let mut fits: Vec<RectFit> = Vec::new();
     for (pose, guess) in &starts {
         let g = guess.unwrap_or(fallback_guess);
-        let turned = (
-            Pose::new(pose.rotation * quarter, pose.translation_mm),
-            [g[1], g[0]],
-        );
+        let turned = (pose.quarter_turned(), [g[1], g[0]]);
         for (p, g) in [(*pose, g), turned] {
             let start_top = top.map(|t| if g[0] >= g[1] { t } else { [t[1], t[0]] });
             if let Some(f) = fit_rectangle(&cands, &p, start_top, g, bin_height_mm, &rect_cfg) {

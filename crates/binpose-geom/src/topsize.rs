@@ -31,7 +31,7 @@
 //! sides running towards it, with no gap over [`RUN_GAP_MM`]); with neither seen the axis
 //! keeps the guess.
 
-use nalgebra::{Rotation3, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::paper::top_k_by_score;
@@ -357,12 +357,8 @@ fn measure_rounds(
                 .max((new_half[1] - half[1]).abs());
         // Keep the long side on x (`BinDimensions` orders length >= width).
         let (pose, new_half) = if new_half[1] > new_half[0] {
-            let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
             measured.swap(0, 1);
-            (
-                Pose::new(pose.rotation * rz, pose.translation_mm),
-                [new_half[1], new_half[0]],
-            )
+            (pose.quarter_turned(), [new_half[1], new_half[0]])
         } else {
             (pose, new_half)
         };

@@ -331,33 +331,30 @@ fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
     };
     let (cloud, width) = structured(&pts, f, (w, h), cols, rows);
     let cfg = RefineConfig::default();
+    // A guess of length `length`: the x axis not measured, its length strictly between `lo`
+    // and `hi`, the rotation right.
+    let run = |length: f64, lo: f64, hi: f64| {
+        let guess = BinDimensions::new(length, 380.0, 250.0).unwrap();
+        let out = refine_pose_free_size(&cloud, width, &gt, &guess, &cfg).unwrap();
+        assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
+        assert!(
+            out.top.length_mm > lo && out.top.length_mm < hi,
+            "{:?}",
+            out.top
+        );
+        let (_, er) = errors(&gt, &out.refinement.pose);
+        assert!(er < 1.0, "{er} deg");
+        out
+    };
     // The guess (620: +-310) reaches past the rim in view (x = -300 to +180, farther out on
     // some rows): the cut side stays between the end of the rim in view and the guess (the
     // rounds' refinements can move it in to the rim's end in view: 600 here).
-    let bin_guess = BinDimensions::new(620.0, 380.0, 250.0).unwrap();
-    let out = refine_pose_free_size(&cloud, width, &gt, &bin_guess, &cfg).unwrap();
-    assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
-    assert!(
-        out.top.length_mm > 595.0 && out.top.length_mm < 621.0,
-        "{:?}",
-        out.top
-    );
+    let out = run(620.0, 595.0, 621.0);
     assert!((out.top.width_mm - 400.0).abs() < 4.0, "{:?}", out.top);
-    let (_, er) = errors(&gt, &out.refinement.pose);
-    assert!(er < 1.0, "{er} deg");
     // A guess shorter than the rim in view (420: +-210; the frame cuts the rim from x = +180
     // on, farther out on some rows): the cut side is pushed out to where the rim leaves the
     // image, at least 480 mm from the seen side, and not past the true 600.
-    let short = BinDimensions::new(420.0, 380.0, 250.0).unwrap();
-    let out = refine_pose_free_size(&cloud, width, &gt, &short, &cfg).unwrap();
-    assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
-    assert!(
-        out.top.length_mm > 475.0 && out.top.length_mm < 605.0,
-        "{:?}",
-        out.top
-    );
-    let (_, er) = errors(&gt, &out.refinement.pose);
-    assert!(er < 1.0, "{er} deg");
+    run(420.0, 475.0, 605.0);
 }
 
 /// The guess from the segments of a perfect detection is the true top.

@@ -793,18 +793,9 @@ fn robust_fit(dets: &Detections, size: &BinSize) -> Result<binpose_geom::RobustF
 /// across, the posed sides sat hundreds of mm from the rim's.)
 fn long_side_on_x(pose: Pose, extent: Option<[f64; 2]>) -> (Pose, Option<[f64; 2]>) {
     match extent {
-        Some([x, y]) if y > x => (quarter_turned(&pose), Some([y, x])),
+        Some([x, y]) if y > x => (pose.quarter_turned(), Some([y, x])),
         e => (pose, e),
     }
-}
-
-/// `pose` turned 90 degrees about the bin's z axis (length and width swap places).
-fn quarter_turned(pose: &Pose) -> Pose {
-    let quarter = nalgebra::Rotation3::from_axis_angle(
-        &nalgebra::Vector3::z_axis(),
-        std::f64::consts::FRAC_PI_2,
-    );
-    Pose::new(pose.rotation * quarter, pose.translation_mm)
 }
 
 /// Refines the robust and the paper's poses against the scan and keeps the better fit; with
@@ -947,7 +938,7 @@ fn refine_measured(
                 BinDimensions::new(sizes[0], sizes[1], free.bin.height_mm)?
             } else {
                 // The length runs along the pose's y: turn it so that it runs along x.
-                pose = quarter_turned(&pose);
+                pose = pose.quarter_turned();
                 measured.swap(0, 1);
                 BinDimensions::new(sizes[1], sizes[0], free.bin.height_mm)?
             }
@@ -1038,7 +1029,7 @@ fn best_free_size(
 /// decides.
 fn with_quarter_turns(starts: &[Pose]) -> Vec<Pose> {
     let mut out = starts.to_vec();
-    out.extend(starts.iter().map(quarter_turned));
+    out.extend(starts.iter().map(Pose::quarter_turned));
     out
 }
 
