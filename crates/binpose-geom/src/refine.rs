@@ -348,6 +348,207 @@ fn irls_plane(points: &[Vector3<f64>], start: PlaneZ, c: f64, iterations: usize)
     plane
 }
 
+/// Histogram bin of [`levels`] (mm).
+const LEVEL_BIN_MM: f64 = 0.5;
+/// Surfaces closer than this along the bin's z are one level (mm): a flange's upper face a
+/// millimetre or two below the rim is within a sensor's noise of it.
+pub(crate) const LEVEL_GAP_MM: f64 = 2.5;
+/// A level counts when it holds at least this share of the largest level's points.
+const LEVEL_SHARE: f64 = 0.15;
+
+/// One peak of a height histogram: its centre (mm) and the points within 1 mm of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Level {
+    pub(crate) centre: f64,
+    pub(crate) mass: usize,
+}
+
+/// The distinct levels among heights `dz` (mm) within `[-2 tol, 2 tol]`, lowest first: peaks
+/// of a 0.5 mm histogram (smoothed 1-2-1) that are the highest within `LEVEL_GAP_MM / 2`, hold
+/// at least `LEVEL_SHARE` of the largest peak's points, and are parted from the next kept
+/// peak by a valley under half the lower of the two. A rim's top face and a flange a few mm
+/// below it are two levels; a sensor's noise, a rounded lip's tail or a wall's spread of
+/// heights make none.
+pub(crate) fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
+    let lo = -2.0 * tol;
+    let n = ((4.0 * tol) / LEVEL_BIN_MM).ceil().max(1.0) as usize;
+    let mut counts = vec![0usize; n];
+    for &z in dz {
+        if z.is_finite() && z >= lo {
+            let k = ((z - lo) / LEVEL_BIN_MM) as usize;
+            if k < n {
+                counts[k] += 1;
+            }
+        }
+    }
+    let at = |i: isize| -> f64 {
+        if i < 0 || i as usize >= n {
+            0.0
+        } else {
+            counts[i as usize] as f64
+        }
+    };
+    let smooth: Vec<f64> = (0..n as isize)
+        .map(|i| at(i - 1) + 2.0 * at(i) + at(i + 1))
+        .collect();
+    let w = ((LEVEL_GAP_MM / 2.0) / LEVEL_BIN_MM).round() as usize;
+    let window = 2usize; // +-1 mm for the centre and the mass
+    let mut peaks: Vec<(usize, Level)> = Vec::new();
+    for i in 0..n {
+        if smooth[i] <= 0.0 {
+            continue;
+        }
+        let (a, b) = (i.saturating_sub(w), (i + w).min(n - 1));
+        // Highest in its window; ties to the leftmost.
+        let highest = (a..=b).all(|j| smooth[j] < smooth[i] || (smooth[j] == smooth[i] && j >= i));
+        if !highest {
+            continue;
+        }
+        let (a, b) = (i.saturating_sub(window), (i + window).min(n - 1));
+        let mass: usize = counts[a..=b].iter().sum();
+        let sum: f64 = (a..=b)
+            .map(|j| counts[j] as f64 * (lo + (j as f64 + 0.5) * LEVEL_BIN_MM))
+            .sum();
+        let centre = if mass > 0 { sum / mass as f64 } else { lo };
+        peaks.push((i, Level { centre, mass }));
+    }
+    let max = peaks.iter().map(|p| p.1.mass).max().unwrap_or(0);
+    peaks.retain(|p| p.1.mass as f64 >= LEVEL_SHARE * max as f64 && p.1.mass > 0);
+    // Merge peaks without a valley between them (one level), keeping the larger.
+    let mut kept: Vec<(usize, Level)> = Vec::new();
+    for p in peaks {
+        if let Some(last) = kept.last_mut() {
+            let valley = smooth[last.0..=p.0]
+                .iter()
+                .copied()
+                .fold(f64::INFINITY, f64::min);
+            let lower = smooth[last.0].min(smooth[p.0]);
+            let apart = p.1.centre - last.1.centre >= LEVEL_GAP_MM;
+            if !(apart && valley <= 0.5 * lower) {
+                if p.1.mass > last.1.mass {
+                    *last = p;
+                }
+                continue;
+            }
+        }
+        kept.push(p);
+    }
+    kept.into_iter().map(|p| p.1).collect()
+}
+
+/// The band `[lo, hi]` (mm, about the posed top at 0) holding the rim's top face, from the
+/// heights `dz` of the points on the rim: `[-tol, tol]`, narrowed to halfway towards a
+/// distinct level below the one at the top (a flange's upper face, the outer walls' ledge)
+/// and above it (the true rim, when the pose sits on a flange).
+pub(crate) fn face_band(dz: &[f64], tol: f64) -> (f64, f64) {
+    let lv = levels(dz, tol);
+    let Some(main) = lv
+        .iter()
+        .filter(|l| l.centre.abs() <= LEVEL_GAP_MM)
+        .min_by(|a, b| a.centre.abs().total_cmp(&b.centre.abs()))
+    else {
+        return (-tol, tol);
+    };
+    let below = lv
+        .iter()
+        .filter(|l| l.centre < main.centre && l.centre >= -tol - LEVEL_GAP_MM)
+        .map(|l| l.centre)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let above = lv
+        .iter()
+        .filter(|l| l.centre > main.centre && l.centre <= tol + LEVEL_GAP_MM)
+        .map(|l| l.centre)
+        .fold(f64::INFINITY, f64::min);
+    let lo = if below.is_finite() {
+        (0.5 * (main.centre + below)).max(-tol)
+    } else {
+        -tol
+    };
+    let hi = if above.is_finite() {
+        (0.5 * (main.centre + above)).min(tol)
+    } else {
+        tol
+    };
+    (lo, hi)
+}
+
+/// Angular sectors (of `SECTORS`) around the outline's centre that hold a point.
+fn sectors_hit<'a>(points: impl Iterator<Item = &'a Vector3<f64>>, geo: &Geometry) -> usize {
+    const SECTORS: usize = 64;
+    let mut on = [false; SECTORS];
+    for p in points {
+        let a = (p.y / geo.half_w).atan2(p.x / geo.half_l);
+        let k = ((a + std::f64::consts::PI) / std::f64::consts::TAU * SECTORS as f64) as usize;
+        on[k.min(SECTORS - 1)] = true;
+    }
+    on.iter().filter(|v| **v).count()
+}
+
+/// Of two or more distinct levels among the heights `dz` of `points` (bin frame), the index
+/// of the rim's top face: the topmost level that runs around the outline like the largest
+/// level (in at least half its sectors; clutter above the rim does not). A flange or ledge a
+/// few mm below the rim holds more points than the rim's thin top, and takes the plane onto
+/// itself or between the two. `None` with fewer than two levels.
+fn topmost_level(
+    points: &[Vector3<f64>],
+    dz: &[f64],
+    lv: &[Level],
+    geo: &Geometry,
+) -> Option<usize> {
+    if lv.len() < 2 {
+        return None;
+    }
+    let around = |c: f64| {
+        sectors_hit(
+            points
+                .iter()
+                .zip(dz)
+                .filter(|(_, z)| (**z - c).abs() <= 1.0)
+                .map(|(p, _)| p),
+            geo,
+        )
+    };
+    let main = lv.iter().max_by_key(|l| l.mass)?;
+    let main_sectors = around(main.centre);
+    (0..lv.len())
+        .rev()
+        .find(|&i| lv[i].centre >= main.centre && 2 * around(lv[i].centre) >= main_sectors)
+}
+
+/// The height (mm, above `plane`) of the rim's top face ([`topmost_level`]) on the posed
+/// rim's `ring`; `None` with one level.
+fn top_level(ring: &[Vector3<f64>], plane: &PlaneZ, geo: &Geometry, tol: f64) -> Option<f64> {
+    let dz: Vec<f64> = ring.iter().map(|p| plane.residual(p)).collect();
+    let lv = levels(&dz, tol);
+    topmost_level(ring, &dz, &lv, geo).map(|i| lv[i].centre)
+}
+
+/// The band `[lo, hi]` (mm, about the posed top at 0) of the rim's top face when the pose's
+/// height may be a flange's: the topmost level around the outline ([`topmost_level`]) from
+/// halfway to the level below it to halfway to the level above it (or `tol` beyond it), within
+/// `[-2 tol, 2 tol]`; with one level `[-tol, tol]`. `dz`: the heights of `points`.
+pub(crate) fn topmost_face_band(
+    points: &[Vector3<f64>],
+    dz: &[f64],
+    geo: &Geometry,
+    tol: f64,
+) -> (f64, f64) {
+    let lv = levels(dz, tol);
+    let Some(i) = topmost_level(points, dz, &lv, geo) else {
+        return (-tol, tol);
+    };
+    let face = lv[i].centre;
+    let lo = if i > 0 {
+        0.5 * (lv[i - 1].centre + face)
+    } else {
+        face - tol
+    };
+    let hi = lv
+        .get(i + 1)
+        .map_or(face + tol, |up| 0.5 * (face + up.centre));
+    (lo.max(-2.0 * tol), hi.min(2.0 * tol))
+}
+
 /// RANSAC over the band points for the rim's plane, normals within `max_tilt` of the bin's z
 /// axis. A candidate scores by how much of the outline its inliers cover (angular sectors
 /// around the bin's centre, so a distractor's top beside one side scores little) less the
@@ -662,6 +863,30 @@ fn band_points(
         .collect()
 }
 
+/// The band points of `pose` on the rim's top face: within `tol` of the rim's height and
+/// within the face's band ([`face_band`], from the points on the posed outline's ring).
+fn top_face_points(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    geo: &Geometry,
+    band: f64,
+    tol: f64,
+    ring_inner: f64,
+) -> Vec<Vector3<f64>> {
+    let mut top = band_points(points, pose, geo, band, 2.0 * tol, 2.0 * tol, ring_inner);
+    let dz: Vec<f64> = top
+        .iter()
+        .filter(|p| geo.outside(p) >= -ring_inner)
+        .map(|p| p.z - geo.top_z)
+        .collect();
+    let (lo, hi) = face_band(&dz, tol);
+    top.retain(|p| {
+        let z = p.z - geo.top_z;
+        z >= lo && z <= hi
+    });
+    top
+}
+
 /// One plane step (RANSAC when `search`, else IRLS from the current plane) and one in-plane
 /// step at `band`.
 fn step(
@@ -740,9 +965,29 @@ fn step(
         let c = (4.685 * 1.4826 * mad).clamp(2.0, tol);
         plane = irls_plane(&near, plane, c, 3);
     }
+    if !search {
+        // A flange or ledge a few mm below the rim holds more points than the rim's thin top
+        // face and can take the plane: the rim is the level above it.
+        let ring: Vec<Vector3<f64>> = near
+            .iter()
+            .filter(|p| geo.outside(p) >= -cfg.ring_inner_mm)
+            .copied()
+            .collect();
+        if let Some(up) = top_level(&ring, &plane, geo, tol) {
+            let lifted = PlaneZ {
+                c: plane.c + up,
+                ..plane
+            };
+            // A tight fit to the top face alone (the walls below it and the flange left out),
+            // which also takes out a tilt the mixed levels gave the plane.
+            plane = irls_plane(&near, lifted, 0.8 * LEVEL_GAP_MM, 3);
+            plane = irls_plane(&near, plane, 0.5 * LEVEL_GAP_MM, 3);
+        }
+    }
     let pose = apply_plane(pose, &plane, geo);
-    // Top-face points in the updated frame.
-    let top = band_points(points, &pose, geo, band, tol, tol, cfg.ring_inner_mm);
+    // Top-face points in the updated frame (a level below the top face, a flange, left out:
+    // its edge is not the rim's).
+    let top = top_face_points(points, &pose, geo, band, tol, cfg.ring_inner_mm);
     Ok(inplane_update(&pose, &top, geo, band, cfg).unwrap_or(pose))
 }
 
@@ -765,6 +1010,8 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     let to_bin = ToBin::new(pose);
     let (mut rim, mut walls, mut above, mut sum_z2) = (0usize, 0usize, 0usize, 0.0);
     let mut top = Vec::new();
+    let mut ring: Vec<(Vector3<f64>, f64)> = Vec::new();
+    let mut inner: Vec<(Vector3<f64>, f64)> = Vec::new();
     // Per side: points just outside it at rim height, and all points there up to rim height.
     let mut beyond = [(0usize, 0usize); 4];
     for p in points {
@@ -782,15 +1029,44 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
                 beyond[side].0 += 1;
             }
         }
-        if dz.abs() <= tol {
-            if out <= 3.0 && out >= -cfg.ring_inner_mm {
-                rim += 1;
-                sum_z2 += dz * dz;
-                top.push(b);
-            }
+        if out <= 3.0 && out >= -cfg.ring_inner_mm && dz.abs() <= 2.0 * tol {
+            ring.push((b, dz));
+        } else if out < -cfg.ring_inner_mm
+            && out >= -(cfg.ring_inner_mm + INNER_FACE_MM)
+            && dz > 0.0
+            && dz <= 2.0 * tol
+        {
+            inner.push((b, dz));
         } else if dz < -tol && dz > -40.0 && out.abs() <= 3.0 {
             walls += 1;
         } else if dz > tol && dz < 60.0 && out <= 3.0 && out >= -cfg.ring_inner_mm {
+            above += 1;
+        }
+    }
+    // The top face's band: a distinct level below it (a flange) is not the rim, and a level
+    // above it (the rim, when the pose sits on a flange) contradicts the pose.
+    let dz: Vec<f64> = ring.iter().map(|r| r.1).collect();
+    let (lo, hi) = face_band(&dz, tol);
+    // A pose on a flange as wide as the ring, its outline the flange's: the rim's top face,
+    // the topmost level around the outline, lies above it farther inside, and contradicts it.
+    let wide: Vec<(Vector3<f64>, f64)> = ring.iter().chain(&inner).copied().collect();
+    let wide_dz: Vec<f64> = wide.iter().map(|r| r.1).collect();
+    let wide_pts: Vec<Vector3<f64>> = wide.iter().map(|r| r.0).collect();
+    let (face_lo, face_hi) = topmost_face_band(&wide_pts, &wide_dz, geo, tol);
+    if face_lo >= 0.5 * LEVEL_GAP_MM {
+        above += inner
+            .iter()
+            .filter(|(_, z)| *z >= face_lo && *z <= face_hi)
+            .count();
+    }
+    for (b, dz) in ring {
+        if dz >= lo && dz <= hi {
+            rim += 1;
+            sum_z2 += dz * dz;
+            top.push(b);
+        } else if dz < -tol && geo.outside(&b).abs() <= 3.0 {
+            walls += 1;
+        } else if dz > hi {
             above += 1;
         }
     }
@@ -842,6 +1118,10 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
         score,
     }
 }
+
+/// How far inside the ring [`score_pose`] looks for the rim's top face above a pose that
+/// sits on a flange (mm; flanges up to 25 mm wide, plus the wall).
+const INNER_FACE_MM: f64 = 30.0;
 
 /// Inner and outer distance (mm) of the band outside the outline where [`FitQuality::edge_drop`]
 /// looks for the surface continuing at rim height (beyond a flange or rounded lip).
@@ -1111,5 +1391,60 @@ pub fn refine_pose(
         None => Err(last_err.unwrap_or_else(|| GeomError::NoPlane {
             reason: "no hypothesis could be refined".to_string(),
         })),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Heights of `n` points about `centre`, spread evenly over +-`half` (mm).
+    fn spread(centre: f64, half: f64, n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|i| centre - half + 2.0 * half * (i as f64 + 0.5) / n as f64)
+            .collect()
+    }
+
+    #[test]
+    fn one_noisy_face_is_one_level_and_keeps_the_whole_band() {
+        let dz = spread(0.2, 1.0, 500);
+        let lv = levels(&dz, 5.0);
+        assert_eq!(lv.len(), 1, "{lv:?}");
+        assert!((lv[0].centre - 0.2).abs() < 0.3, "{lv:?}");
+        assert_eq!(face_band(&dz, 5.0), (-5.0, 5.0));
+    }
+
+    #[test]
+    fn a_rounded_lip_tail_below_the_face_is_no_level() {
+        // A face at 0 and a tail thinning out to 4 mm below it (a rounded outer edge).
+        let mut dz = spread(0.0, 0.7, 400);
+        for k in 1..=8 {
+            dz.extend(spread(-0.5 * k as f64, 0.25, 40 / k));
+        }
+        assert_eq!(face_band(&dz, 5.0), (-5.0, 5.0), "{:?}", levels(&dz, 5.0));
+    }
+
+    #[test]
+    fn a_flange_below_the_face_narrows_the_band_halfway() {
+        // A thin rim at 0 and a wider flange 4.6 mm below it (three times its points).
+        let mut dz = spread(0.0, 0.6, 200);
+        dz.extend(spread(-4.6, 0.6, 600));
+        let lv = levels(&dz, 5.0);
+        assert_eq!(lv.len(), 2, "{lv:?}");
+        let (lo, hi) = face_band(&dz, 5.0);
+        assert!((lo + 2.3).abs() < 0.3 && hi == 5.0, "{lo} {hi}");
+        // Seen from the flange (the pose on it): the rim is a level above, cut halfway.
+        let up: Vec<f64> = dz.iter().map(|z| z + 4.6).collect();
+        let (lo, hi) = face_band(&up, 5.0);
+        assert!(lo == -5.0 && (hi - 2.3).abs() < 0.3, "{lo} {hi}");
+    }
+
+    #[test]
+    fn a_small_level_is_noise() {
+        // 5% of the points 4 mm below: under LEVEL_SHARE of the face.
+        let mut dz = spread(0.0, 0.6, 400);
+        dz.extend(spread(-4.0, 0.6, 20));
+        assert_eq!(face_band(&dz, 5.0), (-5.0, 5.0));
+        assert!(face_band(&[], 5.0) == (-5.0, 5.0));
     }
 }

@@ -36,8 +36,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::paper::top_k_by_score;
 use crate::refine::{
-    fit_side_line, is_valid, refine_pose, subsample, Geometry, RefineConfig, Refinement, SideBins,
-    ToBin,
+    fit_side_line, is_valid, refine_pose, subsample, topmost_face_band, Geometry, RefineConfig,
+    Refinement, SideBins, ToBin,
 };
 use crate::{BinDimensions, GeomError, Pose, Segment3};
 
@@ -254,17 +254,28 @@ fn measure(
             height,
         };
         let to_bin = ToBin::new(&pose);
-        let top: Vec<(Vector3<f64>, bool)> = pts
+        let mut top: Vec<(Vector3<f64>, bool)> = pts
             .iter()
             .filter_map(|(p, frame)| {
                 let b = to_bin.apply(p);
                 let out = geo.outside(&b);
-                ((b.z - geo.top_z).abs() <= tol
+                ((b.z - geo.top_z).abs() <= 2.0 * tol
                     && out <= band
                     && out >= -(band + cfg.ring_inner_mm))
                     .then_some((b, *frame))
             })
             .collect();
+        // The top face only: a flange a few mm below the rim, which would join the rim's run
+        // and widen the top by its width, is a level of its own; and a pose refined under a
+        // guess as wide as the flange sits on it, with the rim a level above (see
+        // `topmost_face_band`).
+        let dz: Vec<f64> = top.iter().map(|(b, _)| b.z - geo.top_z).collect();
+        let bins: Vec<Vector3<f64>> = top.iter().map(|(b, _)| *b).collect();
+        let (lo, hi) = topmost_face_band(&bins, &dz, &geo, tol);
+        top.retain(|(b, _)| {
+            let z = b.z - geo.top_z;
+            z >= lo && z <= hi
+        });
         let edge = |side| measure_side(&top, &geo, side, band, cfg);
         let mut shift = Vector3::zeros();
         for axis in 0..2 {

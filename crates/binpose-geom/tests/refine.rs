@@ -13,6 +13,19 @@ use rand_chacha::ChaCha8Rng;
 /// Points (camera mm) of a bin of `bin` size at `pose`: rim top face (wall 6 mm), the walls'
 /// upper parts inside and out, the bin floor, a clutter box, and the floor around.
 fn scene(bin: &BinBox, pose: &Pose, spacing: f64, clutter: bool, seed: u64) -> Vec<[f32; 3]> {
+    scene_walls(bin, pose, spacing, clutter, seed, false)
+}
+
+/// [`scene`], the walls' heights on the grid (`jitter` false) or jittered within a grid step
+/// (a scan of a wall has no preferred heights; the grid's rows stack like ledges).
+fn scene_walls(
+    bin: &BinBox,
+    pose: &Pose,
+    spacing: f64,
+    clutter: bool,
+    seed: u64,
+    jitter: bool,
+) -> Vec<[f32; 3]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (l, w, h) = (bin.length_mm / 2.0, bin.width_mm / 2.0, bin.height_mm / 2.0);
     let t = 6.0;
@@ -31,13 +44,20 @@ fn scene(bin: &BinBox, pose: &Pose, spacing: f64, clutter: bool, seed: u64) -> V
     }
     // Outer walls of the +x and +y sides, inner walls of the -x and -y sides (upper half).
     for z in grid(0.0, h - spacing) {
+        let mut zj = || {
+            if jitter {
+                (z + spacing * (rng.random::<f64>() - 0.5)).min(h - spacing)
+            } else {
+                z
+            }
+        };
         for y in grid(-w, w) {
-            local.push(Point3::new(l, y, z));
-            local.push(Point3::new(-l + t, y.clamp(-w + t, w - t), z));
+            local.push(Point3::new(l, y, zj()));
+            local.push(Point3::new(-l + t, y.clamp(-w + t, w - t), zj()));
         }
         for x in grid(-l, l) {
-            local.push(Point3::new(x, w, z));
-            local.push(Point3::new(x.clamp(-l + t, l - t), -w + t, z));
+            local.push(Point3::new(x, w, zj()));
+            local.push(Point3::new(x.clamp(-l + t, l - t), -w + t, zj()));
         }
     }
     // Bin floor and scene floor.
@@ -424,4 +444,69 @@ fn recovers_a_start_slid_along_a_partly_visible_bin() {
     let out = refine_pose(&pts, &start, &b, &RefineConfig::default()).unwrap();
     let (e_t, e_r) = errors(&gt, &out.pose);
     assert!(e_t < 5.0 && e_r < 0.5, "{e_t} mm {e_r} deg, {:?}", out.fit);
+}
+
+/// The scene's points plus a flange around the outside: its upper face `width` wide, `drop`
+/// below the rim (and more points on it than on the rim's 6 mm top face).
+fn scene_with_flange(bin: &BinBox, pose: &Pose, width: f64, drop: f64, seed: u64) -> Vec<[f32; 3]> {
+    let mut pts = scene_walls(bin, pose, 3.0, true, seed, true);
+    let (l, w, h) = (bin.length_mm / 2.0, bin.width_mm / 2.0, bin.height_mm / 2.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
+    let n = |a: f64| ((2.0 * a) / 3.0).ceil() as usize;
+    let (nx, ny) = (n(l + width), n(w + width));
+    for i in 0..=nx {
+        for j in 0..=ny {
+            let x = -(l + width) + 2.0 * (l + width) * i as f64 / nx as f64;
+            let y = -(w + width) + 2.0 * (w + width) * j as f64 / ny as f64;
+            if x.abs() > l || y.abs() > w {
+                let c = pose.transform_bin_to_camera(&Point3::new(x, y, h - drop));
+                let e = 0.4 * (rng.random::<f64>() - 0.5) * 2.0;
+                pts.push([c.x as f32, c.y as f32, (c.z + e) as f32]);
+            }
+        }
+    }
+    pts
+}
+
+/// A flange 20 mm wide, 4.5 mm below the rim: the top face is the rim's, not the flange's,
+/// whether the size is given or measured (the flange, with more points, took the known-size
+/// plane 2.8 mm down and 6 mm off before the levels; on the generator's scans it widened a
+/// measured top by twice its width). Not covered: a start whose guessed top is as wide as the
+/// flange and that sits on it can stay there (a third seed of this test: 3 mm off, docs/refinement.md).
+#[test]
+fn a_flange_below_the_rim_is_not_the_top() {
+    let gt = truth();
+    let b = bin();
+    let pts = scene_with_flange(&b, &gt, 20.0, 4.5, 21);
+    let cfg = RefineConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let z = gt.axes().2;
+    for trial in 0..2 {
+        let start = perturb(&gt, 20.0, 4.0, &mut rng);
+        let known = refine_pose(&pts, &start, &b, &cfg).unwrap();
+        let (et, er) = errors(&gt, &known.pose);
+        let dz = (known.pose.translation_mm - gt.translation_mm).dot(&z);
+        assert!(
+            et < 1.5 && er < 0.3 && dz.abs() < 1.0,
+            "trial {trial}: {et} mm {er} deg, dz {dz}"
+        );
+        assert!(
+            known.fit.inlier_rms_mm < 1.0,
+            "trial {trial}: {:?}",
+            known.fit
+        );
+        let guess = BinDimensions::new(620.0, 415.0, 250.0).unwrap();
+        let free = refine_pose_free_size(&pts, 0, &start, &guess, &cfg).unwrap();
+        let (et, er) = errors(&gt, &free.refinement.pose);
+        let dz = (free.refinement.pose.translation_mm - gt.translation_mm).dot(&z);
+        assert!(
+            (free.top.length_mm - 600.0).abs() < 3.0 && (free.top.width_mm - 400.0).abs() < 3.0,
+            "trial {trial}: {:?}",
+            free.top
+        );
+        assert!(
+            et < 1.5 && er < 0.3 && dz.abs() < 1.0,
+            "trial {trial}: {et} mm {er} deg, dz {dz}"
+        );
+    }
 }
