@@ -350,6 +350,8 @@ fn irls_plane(points: &[Vector3<f64>], start: PlaneZ, c: f64, iterations: usize)
 
 /// Histogram bin of [`levels`] (mm).
 const LEVEL_BIN_MM: f64 = 0.5;
+/// At most this many bins (a plane tolerance over 512 mm widens them).
+const LEVEL_MAX_BINS: usize = 4096;
 /// Surfaces closer than this along the bin's z are one level (mm): a flange's upper face a
 /// millimetre or two below the rim is within a sensor's noise of it.
 pub(crate) const LEVEL_GAP_MM: f64 = 2.5;
@@ -370,12 +372,20 @@ pub(crate) struct Level {
 /// below it are two levels; a sensor's noise, a rounded lip's tail or a wall's spread of
 /// heights make none.
 pub(crate) fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
+    // A user's configuration may hold any tolerance: none (or a non-finite one) has no levels,
+    // and a huge one gets at most LEVEL_MAX_BINS wider bins.
+    if !(tol.is_finite() && tol > 0.0) {
+        return Vec::new();
+    }
     let lo = -2.0 * tol;
-    let n = ((4.0 * tol) / LEVEL_BIN_MM).ceil().max(1.0) as usize;
+    let n = ((4.0 * tol) / LEVEL_BIN_MM)
+        .ceil()
+        .clamp(1.0, LEVEL_MAX_BINS as f64) as usize;
+    let bin = 4.0 * tol / n as f64;
     let mut counts = vec![0usize; n];
     for &z in dz {
         if z.is_finite() && z >= lo {
-            let k = ((z - lo) / LEVEL_BIN_MM) as usize;
+            let k = ((z - lo) / bin) as usize;
             if k < n {
                 counts[k] += 1;
             }
@@ -391,8 +401,8 @@ pub(crate) fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
     let smooth: Vec<f64> = (0..n as isize)
         .map(|i| at(i - 1) + 2.0 * at(i) + at(i + 1))
         .collect();
-    let w = ((LEVEL_GAP_MM / 2.0) / LEVEL_BIN_MM).round() as usize;
-    let window = 2usize; // +-1 mm for the centre and the mass
+    let w = ((LEVEL_GAP_MM / 2.0) / bin).round() as usize;
+    let window = (1.0 / bin).round() as usize; // +-1 mm for the centre and the mass
     let mut peaks: Vec<(usize, Level)> = Vec::new();
     for i in 0..n {
         if smooth[i] <= 0.0 {
@@ -407,31 +417,35 @@ pub(crate) fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
         let (a, b) = (i.saturating_sub(window), (i + window).min(n - 1));
         let mass: usize = counts[a..=b].iter().sum();
         let sum: f64 = (a..=b)
-            .map(|j| counts[j] as f64 * (lo + (j as f64 + 0.5) * LEVEL_BIN_MM))
+            .map(|j| counts[j] as f64 * (lo + (j as f64 + 0.5) * bin))
             .sum();
         let centre = if mass > 0 { sum / mass as f64 } else { lo };
         peaks.push((i, Level { centre, mass }));
     }
     let max = peaks.iter().map(|p| p.1.mass).max().unwrap_or(0);
     peaks.retain(|p| p.1.mass as f64 >= LEVEL_SHARE * max as f64 && p.1.mass > 0);
-    // Merge peaks without a valley between them (one level), keeping the larger.
+    // A peak within LEVEL_GAP_MM of the current level's largest peak, or without a valley
+    // under half the lower of the two between them, joins that level (the larger peak stands
+    // for it). Tested against the largest peak, not against the level's last peak: chaining
+    // peaks each under the gap from the next merges levels farther apart than the gap, and was
+    // worse on validation (height only: 0.031 -> 0.034 cm, 2 -> 4 flagged).
     let mut kept: Vec<(usize, Level)> = Vec::new();
-    for p in peaks {
+    for (i, p) in peaks {
         if let Some(last) = kept.last_mut() {
-            let valley = smooth[last.0..=p.0]
+            let valley = smooth[last.0..=i]
                 .iter()
                 .copied()
                 .fold(f64::INFINITY, f64::min);
-            let lower = smooth[last.0].min(smooth[p.0]);
-            let apart = p.1.centre - last.1.centre >= LEVEL_GAP_MM;
+            let lower = smooth[last.0].min(smooth[i]);
+            let apart = p.centre - last.1.centre >= LEVEL_GAP_MM;
             if !(apart && valley <= 0.5 * lower) {
-                if p.1.mass > last.1.mass {
-                    *last = p;
+                if p.mass > last.1.mass {
+                    *last = (i, p);
                 }
                 continue;
             }
         }
-        kept.push(p);
+        kept.push((i, p));
     }
     kept.into_iter().map(|p| p.1).collect()
 }
@@ -1049,10 +1063,13 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     let (lo, hi) = face_band(&dz, tol);
     // A pose on a flange as wide as the ring, its outline the flange's: the rim's top face,
     // the topmost level around the outline, lies above it farther inside, and contradicts it.
-    let wide: Vec<(Vector3<f64>, f64)> = ring.iter().chain(&inner).copied().collect();
-    let wide_dz: Vec<f64> = wide.iter().map(|r| r.1).collect();
-    let wide_pts: Vec<Vector3<f64>> = wide.iter().map(|r| r.0).collect();
-    let (face_lo, face_hi) = topmost_face_band(&wide_pts, &wide_dz, geo, tol);
+    let (face_lo, face_hi) = if inner.len() >= (cfg.min_points / 4).max(1) {
+        let wide_pts: Vec<Vector3<f64>> = ring.iter().chain(&inner).map(|r| r.0).collect();
+        let wide_dz: Vec<f64> = ring.iter().chain(&inner).map(|r| r.1).collect();
+        topmost_face_band(&wide_pts, &wide_dz, geo, tol)
+    } else {
+        (-tol, tol)
+    };
     if face_lo >= 0.5 * LEVEL_GAP_MM {
         above += inner
             .iter()
@@ -1064,7 +1081,7 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
             rim += 1;
             sum_z2 += dz * dz;
             top.push(b);
-        } else if dz < -tol && geo.outside(&b).abs() <= 3.0 {
+        } else if dz < -tol && dz > -40.0 && geo.outside(&b).abs() <= 3.0 {
             walls += 1;
         } else if dz > hi {
             above += 1;
@@ -1446,5 +1463,92 @@ mod tests {
         dz.extend(spread(-4.0, 0.6, 20));
         assert_eq!(face_band(&dz, 5.0), (-5.0, 5.0));
         assert!(face_band(&[], 5.0) == (-5.0, 5.0));
+    }
+
+    #[test]
+    fn a_peak_joins_the_level_of_the_largest_peak_within_the_gap() {
+        // 0 and 2.4 mm: under LEVEL_GAP_MM from the largest peak, one level at its centre.
+        let mut dz = spread(0.0, 0.3, 400);
+        dz.extend(spread(2.4, 0.3, 150));
+        let lv = levels(&dz, 5.0);
+        assert_eq!(lv.len(), 1, "{lv:?}");
+        assert!(lv[0].centre.abs() < 0.3, "{lv:?}");
+        // And 4.8 mm: 2.4 from the peak it follows but 4.8 from the level's largest, with a
+        // valley between: a level of its own.
+        dz.extend(spread(4.8, 0.3, 150));
+        let lv = levels(&dz, 5.0);
+        assert_eq!(lv.len(), 2, "{lv:?}");
+        assert!((lv[1].centre - 4.8).abs() < 0.3, "{lv:?}");
+    }
+
+    /// `n` points on each side of the outline at height `z` (bin frame).
+    fn outline(geo: &Geometry, z: f64, n: usize) -> Vec<Vector3<f64>> {
+        let mut out = Vec::new();
+        for i in 0..n {
+            let t = -1.0 + 2.0 * (i as f64 + 0.5) / n as f64;
+            out.push(Vector3::new(geo.half_l, t * geo.half_w, z));
+            out.push(Vector3::new(-geo.half_l, t * geo.half_w, z));
+            out.push(Vector3::new(t * geo.half_l, geo.half_w, z));
+            out.push(Vector3::new(t * geo.half_l, -geo.half_w, z));
+        }
+        out
+    }
+
+    fn geo() -> Geometry {
+        Geometry {
+            half_l: 300.0,
+            half_w: 200.0,
+            top_z: 125.0,
+            height: 250.0,
+        }
+    }
+
+    #[test]
+    fn the_plane_goes_up_to_the_rim_above_a_flange() {
+        let geo = geo();
+        // The plane on a flange (three times the rim's points), the rim 4.5 mm above it.
+        let mut ring = outline(&geo, 0.0, 600);
+        ring.extend(outline(&geo, 4.5, 200));
+        let flat = PlaneZ {
+            a: 0.0,
+            b: 0.0,
+            c: 0.0,
+        };
+        let up = top_level(&ring, &flat, &geo, 5.0);
+        assert!(up.is_some_and(|u| (u - 4.5).abs() < 0.3), "{up:?}");
+        // One level: nothing to move.
+        assert_eq!(top_level(&outline(&geo, 0.0, 600), &flat, &geo, 5.0), None);
+    }
+
+    #[test]
+    fn clutter_above_the_rim_in_a_few_sectors_does_not_lift_the_plane() {
+        let geo = geo();
+        let mut ring = outline(&geo, 0.0, 400);
+        // A box top 4 mm above the rim by the +x wall, with more points than a side.
+        for i in 0..600 {
+            let f = i as f64 / 600.0;
+            ring.push(Vector3::new(270.0 + 20.0 * f, -20.0 + 40.0 * f, 4.0));
+        }
+        let flat = PlaneZ {
+            a: 0.0,
+            b: 0.0,
+            c: 0.0,
+        };
+        let up = top_level(&ring, &flat, &geo, 5.0);
+        assert!(up.is_none_or(|u| u.abs() < 0.3), "{up:?}");
+        let dz: Vec<f64> = ring.iter().map(|p| p.z).collect();
+        let (lo, hi) = topmost_face_band(&ring, &dz, &geo, 5.0);
+        assert!(lo <= 0.0 && hi > 0.0, "{lo} {hi}");
+    }
+
+    #[test]
+    fn any_tolerance_is_safe() {
+        let mut dz = spread(0.0, 0.6, 200);
+        dz.extend([f64::NAN, f64::INFINITY, -1e300]);
+        for tol in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(levels(&dz, tol).is_empty(), "{tol}");
+        }
+        // A huge tolerance: a bounded histogram, the face still one level.
+        assert_eq!(levels(&dz, 1e12).len(), 1);
     }
 }

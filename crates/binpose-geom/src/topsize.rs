@@ -269,6 +269,9 @@ fn measure(
         // and widen the top by its width, is a level of its own; and a pose refined under a
         // guess as wide as the flange sits on it, with the rim a level above (see
         // `topmost_face_band`).
+        // (From every point of the band: keeping only those within 45 mm of the posed
+        // outline, so that contents a few mm above the rim farther in could not be the face,
+        // changed nothing on validation and turned one tall-clutter stress view 0.5 -> 13 cm.)
         let dz: Vec<f64> = top.iter().map(|(b, _)| b.z - geo.top_z).collect();
         let bins: Vec<Vector3<f64>> = top.iter().map(|(b, _)| *b).collect();
         let (lo, hi) = topmost_face_band(&bins, &dz, &geo, tol);
