@@ -354,15 +354,15 @@ const LEVEL_BIN_MM: f64 = 0.5;
 const LEVEL_MAX_BINS: usize = 4096;
 /// Surfaces closer than this along the bin's z are one level (mm): a flange's upper face a
 /// millimetre or two below the rim is within a sensor's noise of it.
-pub(crate) const LEVEL_GAP_MM: f64 = 2.5;
+const LEVEL_GAP_MM: f64 = 2.5;
 /// A level counts when it holds at least this share of the largest level's points.
 const LEVEL_SHARE: f64 = 0.15;
 
 /// One peak of a height histogram: its centre (mm) and the points within 1 mm of it.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Level {
-    pub(crate) centre: f64,
-    pub(crate) mass: usize,
+struct Level {
+    centre: f64,
+    mass: usize,
 }
 
 /// The distinct levels among heights `dz` (mm) within `[-2 tol, 2 tol]`, lowest first: peaks
@@ -371,7 +371,7 @@ pub(crate) struct Level {
 /// peak by a valley under half the lower of the two. A rim's top face and a flange a few mm
 /// below it are two levels; a sensor's noise, a rounded lip's tail or a wall's spread of
 /// heights make none.
-pub(crate) fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
+fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
     // A user's configuration may hold any tolerance: none (or a non-finite one) has no levels,
     // and a huge one gets at most LEVEL_MAX_BINS wider bins.
     if !(tol.is_finite() && tol > 0.0) {
@@ -454,7 +454,7 @@ pub(crate) fn levels(dz: &[f64], tol: f64) -> Vec<Level> {
 /// heights `dz` of the points on the rim: `[-tol, tol]`, narrowed to halfway towards a
 /// distinct level below the one at the top (a flange's upper face, the outer walls' ledge)
 /// and above it (the true rim, when the pose sits on a flange).
-pub(crate) fn face_band(dz: &[f64], tol: f64) -> (f64, f64) {
+fn face_band(dz: &[f64], tol: f64) -> (f64, f64) {
     let lv = levels(dz, tol);
     let Some(main) = lv
         .iter()
@@ -877,8 +877,9 @@ fn band_points(
         .collect()
 }
 
-/// The band points of `pose` on the rim's top face: within `tol` of the rim's height and
-/// within the face's band ([`face_band`], from the points on the posed outline's ring).
+/// The band points of `pose` on the rim's top face: those within the face's band
+/// ([`face_band`] of the heights within `2 tol` of the rim on the posed outline's ring;
+/// `[-tol, tol]` with one level there).
 fn top_face_points(
     points: &[[f32; 3]],
     pose: &Pose,
