@@ -54,6 +54,12 @@ pub struct SynthArgs {
     /// The other options above it override its settings.
     #[arg(long, value_enum)]
     pub stress: Option<Stress>,
+    /// With `--stress`: write the set's validation twin instead, 5 validation scenes (or
+    /// `--val-scenes`) of the same condition from a seed of their own (the name's seed,
+    /// salted; `--seed` does not apply), to tune on (`eval --split val`); the test scenes stay
+    /// for figures only.
+    #[arg(long, requires = "stress")]
+    pub stress_val: bool,
 }
 
 /// Named stress conditions of `cargo xtask synth --stress` (see docs/refinement.md).
@@ -85,9 +91,13 @@ impl Stress {
 
     /// A seed of the set's own (the bytes of its name), apart from every development seed.
     pub fn seed(self) -> u64 {
-        self.name().bytes().fold(0x5757_5eed_u64, |h, b| {
-            h.wrapping_mul(0x100_0000_01b3) ^ u64::from(b)
-        })
+        fold_bytes(0x5757_5eed_u64, self.name().as_bytes())
+    }
+
+    /// The seed of the set's validation twin: the name's seed with the bytes of "/val"
+    /// folded in, so that no validation scene repeats a test scene.
+    pub fn val_seed(self) -> u64 {
+        fold_bytes(self.seed(), b"/val")
     }
 
     /// The generator configuration of the set, from the default one.
@@ -149,6 +159,13 @@ fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
     Ok((w, h))
 }
 
+/// `bytes` folded into the hash `h` (multiply, then xor each byte).
+fn fold_bytes(h: u64, bytes: &[u8]) -> u64 {
+    bytes
+        .iter()
+        .fold(h, |h, &b| h.wrapping_mul(0x100_0000_01b3) ^ u64::from(b))
+}
+
 /// Runs `cargo xtask synth`.
 pub fn run(args: SynthArgs) -> anyhow::Result<()> {
     let (w, h) = parse_size(&args.size)?;
@@ -170,12 +187,26 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
             _ => bail!("--distance-mm needs NEAR FAR in mm with 0 < NEAR < FAR, got {d:?}"),
         }
     }
-    let (train_scenes, val_scenes, test_scenes, test_seed) = match args.stress {
-        Some(st) => (0, 0, 5, st.seed()),
+    let (train_scenes, val_scenes, test_scenes, seed, test_seed) = match args.stress {
+        // The validation twin: its scenes come from the master seed's stream, here the
+        // twin's own seed (the test seed is then unused).
+        Some(st) if args.stress_val => (
+            0,
+            if args.val_scenes > 0 {
+                args.val_scenes
+            } else {
+                5
+            },
+            0,
+            st.val_seed(),
+            st.seed(),
+        ),
+        Some(st) => (0, 0, 5, args.seed, st.seed()),
         None => (
             args.scenes,
             args.val_scenes,
             args.test_scenes,
+            args.seed,
             args.test_seed,
         ),
     };
@@ -185,7 +216,7 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
         val_scenes,
         test_scenes,
         views_per_scene: args.views,
-        seed: args.seed,
+        seed,
         test_seed: Some(test_seed),
         config,
         previews: args.previews,
@@ -220,4 +251,24 @@ pub fn run(args: SynthArgs) -> anyhow::Result<()> {
         report.model_ids.len()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::ValueEnum;
+
+    /// Every stress set's validation twin has a seed of its own, apart from every set's test
+    /// seed and every other twin's.
+    #[test]
+    fn stress_validation_twins_have_seeds_of_their_own() {
+        let sets = Stress::value_variants();
+        let mut seeds: Vec<u64> = sets.iter().map(|s| s.seed()).collect();
+        seeds.extend(sets.iter().map(|s| s.val_seed()));
+        let n = seeds.len();
+        seeds.sort_unstable();
+        seeds.dedup();
+        assert_eq!(seeds.len(), n);
+        assert_eq!(n, 2 * sets.len());
+    }
 }

@@ -17,6 +17,10 @@
 //!    gives the pose: origin at the rectangle's centre, `height / 2` below the rim, z the rim
 //!    normal toward the camera, x along the long side.
 //!
+//! [`rim_rectangles`] stops before the size check: every rim candidate at the bin's height,
+//! for a caller that knows only the height (binpose's refined solver starts from them when the
+//! network's segments fit the scan weakly).
+//!
 //! Points are camera-frame mm (x right, y down, z forward); `(0, 0, 0)` and non-finite points
 //! are missing.
 
@@ -272,7 +276,8 @@ fn clusters(points: &[Vector2<f64>], cell: f64) -> Vec<Vec<usize>> {
             }
             for dx in -1..=1 {
                 for dy in -1..=1 {
-                    let nk = (k.0 + dx, k.1 + dy);
+                    // (Saturating: a cell of a point ~1e20 mm out sits at the i64 limit.)
+                    let nk = (k.0.saturating_add(dx), k.1.saturating_add(dy));
                     if grid.contains_key(&nk) && !seen.contains_key(&nk) {
                         seen.insert(nk, true);
                         queue.push_back(nk);
@@ -373,6 +378,58 @@ pub fn classic_pose(
         });
     }
     let bin = BinDimensions::new(bin.length_mm, bin.width_mm, bin.height_mm)?;
+    let candidates = rim_rectangles(cloud_points, width, height, bin.height_mm, cfg)?;
+    let mut best: Option<(f64, ClassicFit)> = None;
+    let mut closest = String::from("none");
+    let mut closest_err = f64::MAX;
+    for fit in candidates {
+        let size = fit.rectangle_mm;
+        let err_l = (size[0] - bin.length_mm).abs();
+        let err_w = (size[1] - bin.width_mm).abs();
+        let err = err_l + err_w;
+        if err < closest_err {
+            closest_err = err;
+            closest = format!("{:.0} x {:.0} mm", size[0], size[1]);
+        }
+        let ok = err_l <= cfg.size_tolerance * bin.length_mm + cfg.size_slack_mm
+            && err_w <= cfg.size_tolerance * bin.width_mm + cfg.size_slack_mm;
+        if ok && best.as_ref().is_none_or(|b| err < b.0) {
+            best = Some((err, fit));
+        }
+    }
+    best.map(|b| b.1).ok_or(ClassicError::NoRim {
+        length_mm: bin.length_mm,
+        width_mm: bin.width_mm,
+        best: closest,
+    })
+}
+
+/// Every rim candidate of a scan given the bin's height alone: steps 1-4 of the crate docs
+/// without the size check, one [`ClassicFit`] per rim-height cluster with a rim plane and a
+/// rectangle, in the order found (support levels, then clusters). The pose's x runs along the
+/// rectangle's long side, `height_mm / 2` below the rim; `rectangle_mm` is what the scan shows
+/// of the top (a cut view's rim is shorter than the bin). [`classic_pose`] keeps the candidate
+/// that matches the bin's length and width.
+///
+/// Errors: a grid/point count mismatch, a height that is not a plausible bin's (finite, 10 to
+/// 5000 mm: `BinDimensions`), too few valid points, or no dominant plane; an empty list when
+/// no cluster holds a rim.
+pub fn rim_rectangles(
+    cloud_points: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    height_mm: f64,
+    cfg: &ClassicConfig,
+) -> Result<Vec<ClassicFit>, ClassicError> {
+    if width.checked_mul(height) != Some(cloud_points.len()) {
+        return Err(ClassicError::GridMismatch {
+            points: cloud_points.len(),
+            width,
+            height,
+        });
+    }
+    // (Any top size will do: only the height is checked here.)
+    let bin = BinDimensions::new(height_mm.max(1.0), height_mm.max(1.0), height_mm)?;
     let valid = cloud_points.iter().filter(|p| is_valid(p)).count();
     let min = 3 * cfg.min_cluster_points.max(10);
     if valid < min {
@@ -430,9 +487,7 @@ pub fn classic_pose(
 
     let (u, v) = plane_basis(&support.n);
     let cos_tilt = cfg.max_tilt_deg.to_radians().cos();
-    let mut best: Option<(f64, ClassicFit)> = None;
-    let mut closest = String::from("none");
-    let mut closest_err = f64::MAX;
+    let mut out = Vec::new();
     for level in levels {
         // 2. Rim height band above this support.
         let target = level + bin.height_mm;
@@ -482,18 +537,6 @@ pub fn classic_pose(
             let Some((centre, dir, size)) = min_area_rectangle(&flat_rim) else {
                 continue;
             };
-            let err_l = (size[0] - bin.length_mm).abs();
-            let err_w = (size[1] - bin.width_mm).abs();
-            let err = err_l + err_w;
-            if err < closest_err {
-                closest_err = err;
-                closest = format!("{:.0} x {:.0} mm", size[0], size[1]);
-            }
-            let ok = err_l <= cfg.size_tolerance * bin.length_mm + cfg.size_slack_mm
-                && err_w <= cfg.size_tolerance * bin.width_mm + cfg.size_slack_mm;
-            if !ok {
-                continue;
-            }
             let z = rim.n;
             let x = (ru * dir.x + rv * dir.y).normalize();
             let y = z.cross(&x);
@@ -508,16 +551,10 @@ pub fn classic_pose(
                 inliers: inl.len(),
                 rectangle_mm: size,
             };
-            if best.as_ref().is_none_or(|b| err < b.0) {
-                best = Some((err, fit));
-            }
+            out.push(fit);
         }
     }
-    best.map(|b| b.1).ok_or(ClassicError::NoRim {
-        length_mm: bin.length_mm,
-        width_mm: bin.width_mm,
-        best: closest,
-    })
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -1248,6 +1248,22 @@ fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig, far: bool) -> Vec<Pose> 
     out
 }
 
+/// The turn from `from` to `to` (degrees), the 180 degree twin about the bin's z axis
+/// counting as no turn (the same rectangle).
+pub fn turn_deg(from: &Pose, to: &Pose) -> f64 {
+    let a = (from.rotation.inverse() * to.rotation).angle();
+    let b = (from.symmetric_twin().rotation.inverse() * to.rotation).angle();
+    a.min(b).to_degrees()
+}
+
+/// Whether a far result (turned more than [`RefineConfig::far_turn_deg`], or otherwise
+/// another rectangle than the near ones) with `far_score` beats the near results' best
+/// `near_score`: only by a wide margin, 1.5 x + 0.05 (on a nearly square bin with a weak
+/// score, the 90 degree alternative can edge ahead by noise).
+pub fn far_result_wins(far_score: f64, near_score: f64) -> bool {
+    far_score > 1.5 * near_score + 0.05
+}
+
 /// Refine a bin pose against a scan's points (see the module docs for the method).
 ///
 /// * `points`: camera-frame points (mm), any order (a structured cloud's row-major points work
@@ -1369,22 +1385,17 @@ pub fn refine_pose(
     // A result turned far from the start (more than `far_turn_deg`, the 180 degree twin
     // counting as the same) must beat the start and the near results by a wide margin: on a
     // nearly square bin with a weak score, the 90 degree alternative can edge ahead by noise.
-    let turn = |p: &Pose| {
-        let a = (initial.rotation.inverse() * p.rotation).angle();
-        let b = (initial.symmetric_twin().rotation.inverse() * p.rotation).angle();
-        a.min(b).to_degrees()
-    };
     let pick = |far: bool| {
         results
             .iter()
-            .filter(|r| (turn(&r.1) > cfg.far_turn_deg) == far)
+            .filter(|r| (turn_deg(initial, &r.1) > cfg.far_turn_deg) == far)
             .max_by(|a, b| a.2.score.total_cmp(&b.2.score))
             .copied()
     };
     let (near, far) = (pick(false), pick(true));
     let near_score = near.map_or(0.0, |n| n.2.score).max(start_fit.score);
     let best = match (near, far) {
-        (_, Some(f)) if f.2.score > 1.5 * near_score + 0.05 => Some(f),
+        (_, Some(f)) if far_result_wins(f.2.score, near_score) => Some(f),
         (Some(n), _) => Some(n),
         (None, Some(_)) => Some((0, *initial, start_fit)),
         (None, None) => None,

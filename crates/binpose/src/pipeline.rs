@@ -6,7 +6,10 @@ use anyhow::{bail, Context, Result};
 use bin_cloud::augment::crop_resize;
 use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
-use binpose_geom::refine::{refine_pose, score_pose, FitQuality, RefineConfig};
+use binpose_classic::{rim_rectangles, ClassicConfig};
+use binpose_geom::refine::{
+    far_result_wins, refine_pose, score_pose, turn_deg, FitQuality, RefineConfig,
+};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
 use binpose_geom::topsize::{refine_pose_free_size_with, top_guess_from_segments, FreeSizeOptions};
 use binpose_geom::BinDimensions;
@@ -814,23 +817,217 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         let extent = top_guess_from_segments(p, &dets.segments(), &dets.scores);
         guessed.push(long_side_on_x(*p, extent));
     }
-    if guessed.is_empty() {
-        bail!(
+    let cfg = RefineConfig::default();
+    // (No start at all, e.g. degenerate segments: the scan's rim below may still give one.)
+    let from_segments = if guessed.is_empty() {
+        Err(anyhow::anyhow!(
             "no starting pose: {}",
             robust
                 .err()
                 .map_or("no segments".to_string(), |e| e.to_string())
-        );
+        ))
+    } else {
+        refine_from(&guessed, size, cloud, &cfg)
+    };
+    // The network's starts fit weakly or not at all (on dark scans with many dropouts it can
+    // be lost): the scan's own rim candidates at the bin's height above its support (the
+    // classical fit's steps) start a second refinement, and the better fit wins.
+    let segments_gave = match &from_segments {
+        Ok(_) => "fit the scan weakly",
+        Err(_) if guessed.is_empty() => "gave no starting pose",
+        Err(_) => "gave no fit to the scan",
+    };
+    let weak = from_segments
+        .as_ref()
+        .map_or(true, |r| cfg.is_weak(&r.0.fit));
+    let (r, top, top_source, from_scan) = match (weak, from_segments) {
+        (false, Ok((r, t, s))) => (r, t, s, false),
+        (_, first) => {
+            // The scan's rims are at the bin's height, level with the support: their
+            // refinement searches a narrow band about them, not for clutter above.
+            let near_rim = RefineConfig {
+                height_band_mm: SCAN_START_BAND_MM,
+                max_tilt_deg: SCAN_START_TILT_DEG,
+                ..cfg.clone()
+            };
+            let second =
+                scan_guesses(cloud, size).and_then(|g| refine_from(&g, size, cloud, &near_rim));
+            match (first, second) {
+                (Ok(f), Ok(s)) if beats(&s.0, &f.0, size.top_mm.is_some(), &cfg) => {
+                    (s.0, s.1, s.2, true)
+                }
+                (Ok(f), _) => (f.0, f.1, f.2, false),
+                (Err(_), Ok(s)) => (s.0, s.1, s.2, true),
+                (Err(e), Err(s)) => {
+                    return Err(e.context(format!("and from the scan's own rim: {s:#}")))
+                }
+            }
+        }
+    };
+    // (A start measured on the scan is already fitted: not improving it is no news.)
+    let note = if from_scan {
+        Some(format!(
+            "the network's segments {}; the pose was refined from the scan's own rim at the bin's height (fit score {:.3})",
+            segments_gave,
+            r.fit.score
+        ))
+    } else {
+        (!r.improved && top_source == TopSource::Given).then(|| {
+            format!(
+                "refinement did not improve the start (fit score {:.3}); the start pose is returned",
+                r.fit.score
+            )
+        })
+    };
+    Ok(Estimate {
+        pose: r.pose,
+        solver: SolverKind::Refined,
+        residual_mm: r.fit.inlier_rms_mm,
+        top_mm: Some(top),
+        top_source,
+        fit: Some(r.fit),
+        // A top axis not measured on the scan (a side out of view) leaves the centre along it
+        // to the segments' guess: never reliable.
+        reliable: is_reliable(Some(&r.fit))
+            && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1])),
+        note,
+    })
+}
+
+/// Whether the refinement from the scan's rim (`scan`) beats the one from the segments
+/// (`net`): a higher score; with the top given and far from it (turned more than
+/// `far_turn_deg`, the 180 degree twin counting as no turn, or moved more than
+/// `max_shift_mm`), by the refinement's wide margin for far results (1.5 x its score + 0.05):
+/// two weak fits of one rectangle on a rim under clutter, a quarter turn apart, differ by
+/// noise, and a rim half a metre away may be a neighbouring bin of the same size (on the
+/// tall-clutter twin of 15 scenes the distance rule took 0.61 -> 0.36 cm; dark and neighbour
+/// twins unchanged). (With tops measured on the scan, the two are different
+/// rectangles, and a quarter turn between their long sides says nothing: on the dark set's
+/// validation twin, height only, the margin kept two near-square wrong tops, 6 and 11 cm off.)
+fn beats(
+    scan: &binpose_geom::refine::Refinement,
+    net: &binpose_geom::refine::Refinement,
+    given_top: bool,
+    cfg: &RefineConfig,
+) -> bool {
+    let (s, n) = (scan.fit.score, net.fit.score);
+    let moved = (scan.pose.translation_mm - net.pose.translation_mm).norm();
+    let far = moved > cfg.max_shift_mm || turn_deg(&net.pose, &scan.pose) > cfg.far_turn_deg;
+    if given_top && far {
+        far_result_wins(s, n)
+    } else {
+        s > n
     }
+}
+
+/// Rim candidates that fit best at most this many starts from the scan.
+const SCAN_STARTS: usize = 3;
+
+/// The refinement of a start from the scan searches this far above its rim (mm): the
+/// candidate's rim lies in the classical fit's height band (35 mm) at the bin's height.
+const SCAN_START_BAND_MM: f64 = 40.0;
+
+/// The refinement of a start from the scan keeps its top within this angle of the start's
+/// (degrees): the candidate's rim plane is within the classical fit's 10 degrees of its
+/// support's.
+const SCAN_START_TILT_DEG: f64 = 10.0;
+
+/// Starts from the scan alone ([`binpose_classic::rim_rectangles`]: clusters of points at the
+/// bin's height above its support, each with its rim's rectangle): with the top given, the
+/// candidates no larger than it (the classical fit's tolerance) and at least a third of each
+/// side (a rim cut by the frame or by dropouts), nearest the top first; with the height only,
+/// the largest candidates with their rectangles as the top's guess. Lids (see
+/// [`is_solid_top`]) and rectangles no bin could have are dropped.
+fn scan_guesses(cloud: &StructuredCloud, size: &BinSize) -> Result<Vec<(Pose, Option<[f64; 2]>)>> {
+    let cfg = ClassicConfig::default();
+    let mut found = rim_rectangles(
+        cloud.points(),
+        cloud.width(),
+        cloud.height(),
+        size.height_mm,
+        &cfg,
+    )?;
+    match size.top_mm {
+        Some(t) => {
+            let (long, short) = (t[0].max(t[1]), t[0].min(t[1]));
+            let miss = |r: &[f64; 2]| (r[0] - long).abs() + (r[1] - short).abs();
+            // No larger than the top (the classical fit's tolerance) and at least a third of
+            // it: a rim cut by the frame or by dropouts shows less than the whole top, and the
+            // refinement with the top given slides the pose along what is missing.
+            found.retain(|f| {
+                let r = f.rectangle_mm;
+                r[0] <= long * (1.0 + cfg.size_tolerance) + cfg.size_slack_mm
+                    && r[1] <= short * (1.0 + cfg.size_tolerance) + cfg.size_slack_mm
+                    && r[0] >= long / 3.0
+                    && r[1] >= short / 3.0
+            });
+            found.sort_by(|a, b| miss(&a.rectangle_mm).total_cmp(&miss(&b.rectangle_mm)));
+        }
+        // The largest rims first: a bin is the largest open rectangle at its height, and
+        // a box's lid at that height holds more points than a thin rim.
+        None => found.sort_by(|a, b| {
+            let area = |f: &binpose_classic::ClassicFit| f.rectangle_mm[0] * f.rectangle_mm[1];
+            area(b).total_cmp(&area(a))
+        }),
+    }
+    // A bin is open: a candidate whose middle is mostly at its rim's height is a lid or a
+    // box's top, not a rim. (And a rectangle no bin could have, a sliver of a rim, is none.)
+    found.retain(|f| {
+        let [l, w] = f.rectangle_mm;
+        BinDimensions::new(l, w, size.height_mm).is_ok()
+            && !is_solid_top(cloud, &f.pose, f.rectangle_mm, size.height_mm)
+    });
+    if found.is_empty() {
+        bail!("no rim at the bin's height found in the scan");
+    }
+    Ok(found
+        .iter()
+        .take(SCAN_STARTS)
+        .map(|f| (f.pose, Some(f.rectangle_mm)))
+        .collect())
+}
+
+/// Whether the middle of a posed top (the central 60% of each side of `rect_mm`) is mostly
+/// at the rim's height (within 10 mm), as a lid or a box's top is: more than half of at least
+/// 30 points there. An open bin shows its floor or its contents below the rim there.
+fn is_solid_top(cloud: &StructuredCloud, pose: &Pose, rect_mm: [f64; 2], height_mm: f64) -> bool {
+    let inv = pose.isometry().inverse();
+    let (hx, hy, top) = (0.3 * rect_mm[0], 0.3 * rect_mm[1], height_mm / 2.0);
+    let pts = cloud.points();
+    let stride = pts.len().div_ceil(40_000).max(1);
+    let (mut inside, mut level) = (0usize, 0usize);
+    for p in pts.iter().step_by(stride) {
+        if !bin_cloud::is_valid_point(p) {
+            continue;
+        }
+        let q = inv * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        if q.x.abs() <= hx && q.y.abs() <= hy {
+            inside += 1;
+            if (q.z - top).abs() <= 10.0 {
+                level += 1;
+            }
+        }
+    }
+    inside >= 30 && 2 * level > inside
+}
+
+/// The refinement from `guessed` (starts, each with the top's extent in its own frame when the
+/// segments or the scan gave one, long side on x) with what the user gave of the size: the
+/// refinement, the top and where the top came from.
+fn refine_from(
+    guessed: &[(Pose, Option<[f64; 2]>)],
+    size: &BinSize,
+    cloud: &StructuredCloud,
+    cfg: &RefineConfig,
+) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
     let starts: Vec<Pose> = guessed.iter().map(|g| g.0).collect();
-    let cfg = RefineConfig::default();
     // With a top given: refine with it; a weak fit may mean the sizes are a tape measure's
     // (a few mm off), so then the top is also measured on the scan from the given one, and
     // the better fit wins. Without one: measured on the scan from the segments' guess.
-    let (r, top, top_source) = match size.top_mm {
+    let out = match size.top_mm {
         Some(t) => {
             let bin = BinDimensions::new(t[0], t[1], size.height_mm)?;
-            match refine_known_size(cloud, starts.clone(), &bin, &cfg) {
+            match refine_known_size(cloud, starts.clone(), &bin, cfg) {
                 Ok(g) if !cfg.is_weak(&g.fit) => (g, t, TopSource::Given),
                 given => {
                     let from: Vec<(Pose, BinDimensions)> = given
@@ -841,7 +1038,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                         .chain(starts.iter().copied())
                         .map(|p| (p, bin))
                         .collect();
-                    match (given, refine_measured(cloud, &from, &starts, Some(t), &cfg)) {
+                    match (given, refine_measured(cloud, &from, &starts, Some(t), cfg)) {
                         (Ok(g), Ok(m)) if m.0.fit.score <= g.fit.score => (g, t, TopSource::Given),
                         (Ok(g), Err(_)) => (g, t, TopSource::Given),
                         (_, Ok(m)) => m,
@@ -863,40 +1060,21 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                     Ok((*p, BinDimensions::new(l, w, size.height_mm)?))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            match refine_measured(cloud, &from, &starts, None, &cfg) {
+            match refine_measured(cloud, &from, &starts, None, cfg) {
                 Ok(m) => m,
                 // No rim near any start (the measurement does not search): the guessed top
                 // with the quarter turns and the wide search of weak fits finds one first.
                 Err(e) => {
                     let bin = BinDimensions::new(g[0], g[1], size.height_mm)?;
-                    let Ok(found) = refine_known_size(cloud, starts.clone(), &bin, &cfg) else {
+                    let Ok(found) = refine_known_size(cloud, starts.clone(), &bin, cfg) else {
                         return Err(e);
                     };
-                    refine_measured(cloud, &[(found.pose, bin)], &starts, None, &cfg)?
+                    refine_measured(cloud, &[(found.pose, bin)], &starts, None, cfg)?
                 }
             }
         }
     };
-    // (A start measured on the scan is already fitted: not improving it is no news.)
-    let note = (!r.improved && top_source == TopSource::Given).then(|| {
-        format!(
-            "refinement did not improve the start (fit score {:.3}); the start pose is returned",
-            r.fit.score
-        )
-    });
-    Ok(Estimate {
-        pose: r.pose,
-        solver: SolverKind::Refined,
-        residual_mm: r.fit.inlier_rms_mm,
-        top_mm: Some(top),
-        top_source,
-        fit: Some(r.fit),
-        // A top axis not measured on the scan (a side out of view) leaves the centre along it
-        // to the segments' guess: never reliable.
-        reliable: is_reliable(Some(&r.fit))
-            && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1])),
-        note,
-    })
+    Ok(out)
 }
 
 /// The top measured on the scan from each of `from` (a start and its guessed bin, length on
@@ -1164,6 +1342,128 @@ pub fn rim_residual_mm(pose: &Pose, segments: &[Segment3], size: &BinSize) -> f6
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A top-down grid (4 mm pitch) over a floor 1.5 m from the camera: an open bin 400 x 300
+    /// mm, 200 mm high, whose 15 mm rim surrounds its floor 20 mm above the ground, and a
+    /// closed box 150 x 100 mm of the same height (its lid at the rim's height, a solid face
+    /// of about 900 points against the rim's 1300).
+    fn bin_and_box() -> StructuredCloud {
+        let (w, h) = (300usize, 200usize);
+        let mut pts = Vec::with_capacity(w * h);
+        for v in 0..h {
+            for u in 0..w {
+                let (x, y) = ((u as f32 - 150.0) * 4.0, (v as f32 - 100.0) * 4.0);
+                let (bx, by) = ((x + 250.0).abs(), (y - 20.0).abs());
+                let in_bin = bx <= 200.0 && by <= 150.0;
+                let rim = in_bin && (bx > 185.0 || by > 135.0);
+                let lid = (x - 380.0).abs() <= 75.0 && (y + 100.0).abs() <= 50.0;
+                let z = if rim || lid {
+                    1300.0
+                } else if in_bin {
+                    1480.0
+                } else {
+                    1500.0
+                };
+                pts.push([x, y, z]);
+            }
+        }
+        StructuredCloud::new(w, h, pts).unwrap()
+    }
+
+    /// Starts from the scan: the open bin's rim, with its rectangle as the top's guess; the
+    /// box's lid at the same height is no rim (with the height only and with a top the lid's
+    /// size, `is_solid_top` drops it; with the bin's top, the size filter does too).
+    #[test]
+    fn scan_starts_are_open_rims_not_lids() {
+        let cloud = bin_and_box();
+        let size = BinSize::new(200.0, None).unwrap();
+        let starts = scan_guesses(&cloud, &size).unwrap();
+        assert_eq!(starts.len(), 1, "{starts:?}");
+        let (pose, top) = starts[0];
+        let top = top.unwrap();
+        assert!(
+            (top[0] - 400.0).abs() < 12.0 && (top[1] - 300.0).abs() < 12.0,
+            "{top:?}"
+        );
+        let t = pose.translation_mm;
+        assert!(
+            (t.x + 250.0).abs() < 6.0 && (t.y - 20.0).abs() < 6.0,
+            "{t:?}"
+        );
+        // The pose is the bin's centre, half its height below the rim, z toward the camera.
+        assert!((t.z - 1400.0).abs() < 1.0, "{t:?}");
+        assert!(pose.axes().2.z < -0.999);
+        // The lid is what the test is about: it is there, and solid.
+        let lid = Pose::new(
+            nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+                1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0,
+            )),
+            nalgebra::Vector3::new(380.0, -100.0, 1400.0),
+        );
+        assert!(is_solid_top(&cloud, &lid, [150.0, 100.0], 200.0));
+        assert!(!is_solid_top(&cloud, &pose, top, 200.0));
+        // With the top given, a rim that matches it, or part of it (a top twice the rim's:
+        // the rest out of view); none for a top the lid's size (the rim is larger, the lid
+        // solid).
+        for t in [[400.0, 300.0], [800.0, 600.0]] {
+            let given = BinSize::new(200.0, Some(t)).unwrap();
+            assert_eq!(scan_guesses(&cloud, &given).unwrap().len(), 1, "{t:?}");
+        }
+        let small = BinSize::new(200.0, Some([150.0, 100.0])).unwrap();
+        assert!(scan_guesses(&cloud, &small).is_err());
+    }
+
+    fn refinement(pose: Pose, score: f64) -> binpose_geom::refine::Refinement {
+        let fit = FitQuality {
+            inlier_rms_mm: 1.0,
+            boundary_rms_mm: 1.0,
+            rim_inliers: 100,
+            wall_inliers: 0,
+            coverage: 0.5,
+            edge_drop: 1.0,
+            score,
+        };
+        binpose_geom::refine::Refinement {
+            pose,
+            start_pose: pose,
+            fit,
+            start_fit: fit,
+            improved: true,
+            hypothesis: 0,
+        }
+    }
+
+    /// The scan's rim wins on a higher score; a quarter turn or a move of half a metre from
+    /// the segments' result with the top given needs the wide margin (1.5 x + 0.05), a half
+    /// turn (the same rectangle) does not, and with the tops measured neither needs it.
+    #[test]
+    fn the_scans_rim_beats_the_segments_by_score_and_far_turns_by_a_margin() {
+        let cfg = RefineConfig::default();
+        let net = Pose::new(
+            nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3),
+            nalgebra::Vector3::new(10.0, -20.0, 1500.0),
+        );
+        let near = refinement(net, 0.30);
+        let weak = refinement(net, 0.20);
+        assert!(beats(&near, &weak, true, &cfg));
+        assert!(!beats(&weak, &near, true, &cfg));
+        let half = refinement(net.symmetric_twin(), 0.30);
+        assert!(beats(&half, &weak, true, &cfg));
+        let quarter = |score| refinement(net.quarter_turned(), score);
+        assert!(!beats(&quarter(0.30), &weak, true, &cfg));
+        assert!(!beats(&quarter(0.349), &weak, true, &cfg));
+        assert!(beats(&quarter(0.351), &weak, true, &cfg));
+        assert!(beats(&quarter(0.30), &weak, false, &cfg));
+        // Half a metre away (a neighbour of the same size?): the margin too.
+        let away = |score| {
+            let mut p = net;
+            p.translation_mm.x += 500.0;
+            refinement(p, score)
+        };
+        assert!(!beats(&away(0.30), &weak, true, &cfg));
+        assert!(beats(&away(0.36), &weak, true, &cfg));
+        assert!(beats(&away(0.30), &weak, false, &cfg));
+    }
 
     /// A start whose segments run longer along its y axis is turned a quarter, so the
     /// measurement's guess (length on x) lies along the segments' longer side; a start already

@@ -427,17 +427,68 @@ fn every_solver_finds_the_pose_from_noisy_segments() {
     );
 }
 
-/// Segments that give no pose (all at one point): the fallback names every solver's reason.
+/// A lost detector (the four edges of a rectangle 0.4 m beside the bin, on no rim): the
+/// starts from its segments fit weakly, and the refined solver starts again from the scan's
+/// own rim at the bin's height, with the full size and with the height alone, and says so.
+#[test]
+fn lost_segments_give_way_to_the_scans_rim() {
+    let scans = synth_scans(4, 5);
+    assert_eq!(scans.len(), 4);
+    let mut from_scan = 0usize;
+    for (k, s) in scans.iter().enumerate() {
+        let [l, w, h] = s.truth.bin_dims_mm;
+        let mut dets = noisy_detections(&s.truth.segments_camera_mm, 5.0, k);
+        for seg in &mut dets.segments_mm {
+            seg[0] += 400.0;
+            seg[3] += 400.0;
+            seg[1] -= 150.0;
+            seg[4] -= 150.0;
+        }
+        for top_mm in [Some([l.max(w), l.min(w)]), None] {
+            let size = BinSize {
+                height_mm: h,
+                top_mm,
+            };
+            let e = solve(&dets, &size, SolverKind::Refined, &s.cloud)
+                .unwrap_or_else(|e| panic!("scan {k} top {top_mm:?}: {e:#}"));
+            let (te, re) = errors_of(s, &e.pose);
+            let (max_te, max_re) = if top_mm.is_some() {
+                (0.5, 0.5)
+            } else {
+                (1.0, 1.0)
+            };
+            assert!(
+                te < max_te && re < max_re,
+                "scan {k} top {top_mm:?}: {te:.2} cm {re:.2} deg, note {:?}",
+                e.note
+            );
+            assert_eq!(e.solver, SolverKind::Refined, "scan {k}");
+            let said = e.note.as_deref().unwrap_or("");
+            from_scan += usize::from(said.contains("scan's own rim"));
+        }
+    }
+    // (A start 0.4 m off may still reach the rim by the weak fit's search.)
+    assert!(from_scan >= 6, "{from_scan} of 8 poses from the scan's rim");
+}
+
+/// Four segments, all at one point of the first true edge: no pose from them.
+fn degenerate_detections(s: &bin_synth::SynthSample) -> Detections {
+    let c = s.truth.segments_camera_mm[0];
+    Detections {
+        segments_mm: vec![[c[0], c[1], c[2], c[0], c[1], c[2]]; 4],
+        scores: vec![0.9; 4],
+    }
+}
+
+/// Segments that give no pose (all at one point) and a height no rim in the scan has (3 m):
+/// the fallback names every solver's reason, the refined one's from the segments and from
+/// the scan's rim.
 #[test]
 fn fallback_reports_every_solver() {
     let s = &synth_scans(1, 4)[0];
-    let c = s.truth.segments_camera_mm[0];
-    let dets = Detections {
-        segments_mm: vec![[c[0], c[1], c[2], c[0], c[1], c[2]]; 4],
-        scores: vec![0.9; 4],
-    };
+    let dets = degenerate_detections(s);
     let size = BinSize {
-        height_mm: s.truth.bin_height_mm,
+        height_mm: 3000.0,
         top_mm: None,
     };
     let msg = format!(
@@ -446,6 +497,33 @@ fn fallback_reports_every_solver() {
     );
     for name in ["refined", "robust", "paper"] {
         assert!(msg.contains(&format!("{name} solver failed")), "{msg}");
+    }
+    assert!(msg.contains("no starting pose"), "{msg}");
+    assert!(msg.contains("from the scan's own rim"), "{msg}");
+}
+
+/// The same segments with the bin's own height: no start from them, but the scan's rim gives
+/// the refined pose (height only and full size), and the note says so.
+#[test]
+fn no_start_from_the_segments_is_not_the_end() {
+    let s = &synth_scans(1, 4)[0];
+    let dets = degenerate_detections(s);
+    let [l, w, h] = s.truth.bin_dims_mm;
+    for top_mm in [None, Some([l.max(w), l.min(w)])] {
+        let size = BinSize {
+            height_mm: h,
+            top_mm,
+        };
+        let e = solve_with_fallback(&dets, &size, SolverKind::Refined, &s.cloud)
+            .unwrap_or_else(|e| panic!("top {top_mm:?}: {e:#}"));
+        assert_eq!(e.solver, SolverKind::Refined);
+        let (te, re) = errors_of(s, &e.pose);
+        assert!(
+            te < 1.0 && re < 1.0,
+            "top {top_mm:?}: {te:.2} cm {re:.2} deg"
+        );
+        let note = e.note.unwrap_or_default();
+        assert!(note.contains("gave no starting pose"), "{note}");
     }
 }
 
