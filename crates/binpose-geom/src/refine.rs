@@ -563,12 +563,27 @@ pub(crate) fn topmost_face_band(
     (lo.max(-2.0 * tol), hi.min(2.0 * tol))
 }
 
+/// The first plane search scores a plane by the outline's sectors its inliers hold, less
+/// those with points above it; only points at most this far inside the posed outline (mm)
+/// hold a sector. The rim lies at the outline, within the start's error; the contents of a
+/// bin standing above its rim lie deeper inside, and a plane on their tops held more sectors
+/// than the rim (the tall-clutter set's validation twin: 1.5 cm / 3 deg from the truth, the
+/// fit went to the contents' tops 23 mm above the rim and ended 11 cm / 11 deg off).
+const SEARCH_HOLD_INSIDE_MM: f64 = 40.0;
+
+/// Points above a plane count against it in the first search only when at most this far
+/// inside the posed outline (mm): what lies above a wrong plane below the rim (a flange,
+/// a ledge, the contents) is the rim, at the outline; contents standing above the rim, deeper
+/// inside, counted against the rim itself in most sectors.
+const SEARCH_ABOVE_INSIDE_MM: f64 = 30.0;
+
 /// RANSAC over the band points for the rim's plane, normals within `max_tilt` of the bin's z
 /// axis. A candidate scores by how much of the outline its inliers cover (angular sectors
 /// around the bin's centre, so a distractor's top beside one side scores little) less the
 /// sectors holding points up to `above_mm` above it (the rim is the bin's top: the floor, a
 /// pallet, a flange or a plane cutting through the walls all have rim or wall points above
-/// them); ties go to the larger inlier count.
+/// them); only points near the posed outline hold a sector or count from above
+/// ([`SEARCH_HOLD_INSIDE_MM`], [`SEARCH_ABOVE_INSIDE_MM`]); ties go to the larger inlier count.
 fn ransac_top_plane(
     points: &[Vector3<f64>],
     geo: &Geometry,
@@ -583,13 +598,21 @@ fn ransac_top_plane(
         return None;
     }
     let eval_stride = points.len().div_ceil(2000).max(1);
-    let eval: Vec<(Vector3<f64>, usize)> = points
+    // Per evaluation point: its sector, whether it can hold the sector for a plane and
+    // whether it counts against a plane from above (see [`SEARCH_HOLD_INSIDE_MM`]).
+    let eval: Vec<(Vector3<f64>, usize, bool, bool)> = points
         .iter()
         .step_by(eval_stride)
         .map(|p| {
             let a = (p.y / geo.half_w).atan2(p.x / geo.half_l);
             let k = ((a + std::f64::consts::PI) / std::f64::consts::TAU * SECTORS as f64) as usize;
-            (*p, k.min(SECTORS - 1))
+            let out = geo.outside(p);
+            (
+                *p,
+                k.min(SECTORS - 1),
+                out >= -SEARCH_HOLD_INSIDE_MM,
+                out >= -SEARCH_ABOVE_INSIDE_MM,
+            )
         })
         .collect();
     // Samples come from the upper half (by bin z) of the band: the rim is the bin's top, walls
@@ -624,12 +647,14 @@ fn ransac_top_plane(
         let mut on = [false; SECTORS];
         let mut over = [false; SECTORS];
         let mut inliers = 0usize;
-        for (p, k) in &eval {
+        for (p, k, holds, weighs) in &eval {
             let r = plane.residual(p);
             if r.abs() <= vtol {
                 inliers += 1;
-                on[*k] = true;
-            } else if r > vtol && r < above_mm {
+                if *holds {
+                    on[*k] = true;
+                }
+            } else if *weighs && r > vtol && r < above_mm {
                 over[*k] = true;
             }
         }

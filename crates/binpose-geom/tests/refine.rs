@@ -452,20 +452,44 @@ fn scene_with_flange(bin: &BinBox, pose: &Pose, width: f64, drop: f64, seed: u64
     let mut pts = scene_walls(bin, pose, 3.0, true, seed, true);
     let (l, w, h) = (bin.length_mm / 2.0, bin.width_mm / 2.0, bin.height_mm / 2.0);
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
-    let n = |a: f64| ((2.0 * a) / 3.0).ceil() as usize;
-    let (nx, ny) = (n(l + width), n(w + width));
+    let (lx, ly) = (l + width, w + width);
+    let outside = |x: f64, y: f64| x.abs() > l || y.abs() > w;
+    pts.extend(flat_patch(
+        pose,
+        [-lx, lx],
+        [-ly, ly],
+        h - drop,
+        outside,
+        &mut rng,
+    ));
+    pts
+}
+
+/// A flat patch (camera mm) at bin height `z` over `xs` x `ys` (bin frame) on a 3 mm grid, the
+/// points `keep` accepts, with +-0.4 mm of depth noise.
+fn flat_patch(
+    pose: &Pose,
+    xs: [f64; 2],
+    ys: [f64; 2],
+    z: f64,
+    keep: impl Fn(f64, f64) -> bool,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 3]> {
+    let n = |a: [f64; 2]| ((a[1] - a[0]) / 3.0).ceil().max(1.0) as usize;
+    let (nx, ny) = (n(xs), n(ys));
+    let mut out = Vec::new();
     for i in 0..=nx {
         for j in 0..=ny {
-            let x = -(l + width) + 2.0 * (l + width) * i as f64 / nx as f64;
-            let y = -(w + width) + 2.0 * (w + width) * j as f64 / ny as f64;
-            if x.abs() > l || y.abs() > w {
-                let c = pose.transform_bin_to_camera(&Point3::new(x, y, h - drop));
+            let x = xs[0] + (xs[1] - xs[0]) * i as f64 / nx as f64;
+            let y = ys[0] + (ys[1] - ys[0]) * j as f64 / ny as f64;
+            if keep(x, y) {
+                let c = pose.transform_bin_to_camera(&Point3::new(x, y, z));
                 let e = 0.4 * (rng.random::<f64>() - 0.5) * 2.0;
-                pts.push([c.x as f32, c.y as f32, (c.z + e) as f32]);
+                out.push([c.x as f32, c.y as f32, (c.z + e) as f32]);
             }
         }
     }
-    pts
+    out
 }
 
 /// A flange 20 mm wide, 4.5 mm below the rim: the top face is the rim's, not the flange's,
@@ -508,5 +532,38 @@ fn a_flange_below_the_rim_is_not_the_top() {
             et < 1.5 && er < 0.3 && dz.abs() < 1.0,
             "trial {trial}: {et} mm {er} deg, dz {dz}"
         );
+    }
+}
+
+/// A bin whose contents stand above its rim: two boxes' tops 25 mm above it, 60 mm inside the
+/// walls, covering most of the inner area (the tall-clutter stress set).
+fn scene_with_contents_above(bin: &BinBox, pose: &Pose, seed: u64) -> Vec<[f32; 3]> {
+    let mut pts = scene_walls(bin, pose, 3.0, false, seed, true);
+    let (l, w, h) = (bin.length_mm / 2.0, bin.width_mm / 2.0, bin.height_mm / 2.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
+    let inset = 60.0;
+    let ys = [-(w - inset), w - inset];
+    for xs in [[-l + inset, -15.0], [15.0, l - inset]] {
+        pts.extend(flat_patch(pose, xs, ys, h + 25.0, |_, _| true, &mut rng));
+    }
+    pts
+}
+
+/// Contents standing above the rim are not the rim: the first plane search counts only points
+/// near the outline (before, from 15 mm / 3 deg off, it took the contents' tops and the fit
+/// stayed on them, 25 mm up).
+#[test]
+fn contents_above_the_rim_are_not_the_top() {
+    let gt = truth();
+    let b = bin();
+    let pts = scene_with_contents_above(&b, &gt, 31);
+    let cfg = RefineConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    for trial in 0..3 {
+        let start = perturb(&gt, 15.0, 3.0, &mut rng);
+        let out = refine_pose(&pts, &start, &b, &cfg).unwrap();
+        let (et, er) = errors(&gt, &out.pose);
+        assert!(et < 2.0 && er < 0.3, "trial {trial}: {et} mm {er} deg");
+        assert!(out.fit.coverage > 0.9, "trial {trial}: {:?}", out.fit);
     }
 }
