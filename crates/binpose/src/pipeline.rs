@@ -7,9 +7,7 @@ use bin_cloud::augment::crop_resize;
 use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
 use binpose_classic::{rim_rectangles, ClassicConfig};
-use binpose_geom::refine::{
-    far_result_wins, refine_pose, score_pose, turn_deg, FitQuality, RefineConfig,
-};
+use binpose_geom::refine::{refine_pose, score_pose, FitQuality, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
 use binpose_geom::topsize::{refine_pose_free_size_with, top_guess_from_segments, FreeSizeOptions};
 use binpose_geom::BinDimensions;
@@ -853,9 +851,8 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             let second =
                 scan_guesses(cloud, size).and_then(|g| refine_from(&g, size, cloud, &near_rim));
             match (first, second) {
-                (Ok(f), Ok(s)) if beats(&s.0, &f.0, size.top_mm.is_some(), &cfg) => {
-                    (s.0, s.1, s.2, true)
-                }
+                // The higher score wins (see docs/refinement.md, "Which fit wins").
+                (Ok(f), Ok(s)) if s.0.fit.score > f.0.fit.score => (s.0, s.1, s.2, true),
                 (Ok(f), _) => (f.0, f.1, f.2, false),
                 (Err(_), Ok(s)) => (s.0, s.1, s.2, true),
                 (Err(e), Err(s)) => {
@@ -892,32 +889,6 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1])),
         note,
     })
-}
-
-/// Whether the refinement from the scan's rim (`scan`) beats the one from the segments
-/// (`net`): a higher score; with the top given and far from it (turned more than
-/// `far_turn_deg`, the 180 degree twin counting as no turn, or moved more than
-/// `max_shift_mm`), by the refinement's wide margin for far results (1.5 x its score + 0.05):
-/// two weak fits of one rectangle on a rim under clutter, a quarter turn apart, differ by
-/// noise, and a rim half a metre away may be a neighbouring bin of the same size (on the
-/// tall-clutter twin of 15 scenes the distance rule took 0.61 -> 0.36 cm; dark and neighbour
-/// twins unchanged). (With tops measured on the scan, the two are different
-/// rectangles, and a quarter turn between their long sides says nothing: on the dark set's
-/// validation twin, height only, the margin kept two near-square wrong tops, 6 and 11 cm off.)
-fn beats(
-    scan: &binpose_geom::refine::Refinement,
-    net: &binpose_geom::refine::Refinement,
-    given_top: bool,
-    cfg: &RefineConfig,
-) -> bool {
-    let (s, n) = (scan.fit.score, net.fit.score);
-    let moved = (scan.pose.translation_mm - net.pose.translation_mm).norm();
-    let far = moved > cfg.max_shift_mm || turn_deg(&net.pose, &scan.pose) > cfg.far_turn_deg;
-    if given_top && far {
-        far_result_wins(s, n)
-    } else {
-        s > n
-    }
 }
 
 /// Rim candidates that fit best at most this many starts from the scan.
@@ -1411,58 +1382,6 @@ mod tests {
         }
         let small = BinSize::new(200.0, Some([150.0, 100.0])).unwrap();
         assert!(scan_guesses(&cloud, &small).is_err());
-    }
-
-    fn refinement(pose: Pose, score: f64) -> binpose_geom::refine::Refinement {
-        let fit = FitQuality {
-            inlier_rms_mm: 1.0,
-            boundary_rms_mm: 1.0,
-            rim_inliers: 100,
-            wall_inliers: 0,
-            coverage: 0.5,
-            edge_drop: 1.0,
-            score,
-        };
-        binpose_geom::refine::Refinement {
-            pose,
-            start_pose: pose,
-            fit,
-            start_fit: fit,
-            improved: true,
-            hypothesis: 0,
-        }
-    }
-
-    /// The scan's rim wins on a higher score; a quarter turn or a move of half a metre from
-    /// the segments' result with the top given needs the wide margin (1.5 x + 0.05), a half
-    /// turn (the same rectangle) does not, and with the tops measured neither needs it.
-    #[test]
-    fn the_scans_rim_beats_the_segments_by_score_and_far_turns_by_a_margin() {
-        let cfg = RefineConfig::default();
-        let net = Pose::new(
-            nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3),
-            nalgebra::Vector3::new(10.0, -20.0, 1500.0),
-        );
-        let near = refinement(net, 0.30);
-        let weak = refinement(net, 0.20);
-        assert!(beats(&near, &weak, true, &cfg));
-        assert!(!beats(&weak, &near, true, &cfg));
-        let half = refinement(net.symmetric_twin(), 0.30);
-        assert!(beats(&half, &weak, true, &cfg));
-        let quarter = |score| refinement(net.quarter_turned(), score);
-        assert!(!beats(&quarter(0.30), &weak, true, &cfg));
-        assert!(!beats(&quarter(0.349), &weak, true, &cfg));
-        assert!(beats(&quarter(0.351), &weak, true, &cfg));
-        assert!(beats(&quarter(0.30), &weak, false, &cfg));
-        // Half a metre away (a neighbour of the same size?): the margin too.
-        let away = |score| {
-            let mut p = net;
-            p.translation_mm.x += 500.0;
-            refinement(p, score)
-        };
-        assert!(!beats(&away(0.30), &weak, true, &cfg));
-        assert!(beats(&away(0.36), &weak, true, &cfg));
-        assert!(beats(&away(0.30), &weak, false, &cfg));
     }
 
     /// A start whose segments run longer along its y axis is turned a quarter, so the
