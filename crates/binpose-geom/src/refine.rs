@@ -1275,7 +1275,7 @@ fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig, far: bool) -> Vec<Pose> 
 
 /// The turn from `from` to `to` (degrees), the 180 degree twin about the bin's z axis
 /// counting as no turn (the same rectangle).
-pub fn turn_deg(from: &Pose, to: &Pose) -> f64 {
+fn turn_deg(from: &Pose, to: &Pose) -> f64 {
     let a = (from.rotation.inverse() * to.rotation).angle();
     let b = (from.symmetric_twin().rotation.inverse() * to.rotation).angle();
     a.min(b).to_degrees()
@@ -1285,7 +1285,7 @@ pub fn turn_deg(from: &Pose, to: &Pose) -> f64 {
 /// another rectangle than the near ones) with `far_score` beats the near results' best
 /// `near_score`: only by a wide margin, 1.5 x + 0.05 (on a nearly square bin with a weak
 /// score, the 90 degree alternative can edge ahead by noise).
-pub fn far_result_wins(far_score: f64, near_score: f64) -> bool {
+fn far_result_wins(far_score: f64, near_score: f64) -> bool {
     far_score > 1.5 * near_score + 0.05
 }
 
