@@ -248,7 +248,10 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
             ));
         }
     }
-    let mut bytes = Vec::new();
+    // Sized once: growing it by doubling would copy the file several times and touch about
+    // three times its size in fresh pages (the kernel zeroes each), most of a large scan's read.
+    let capacity = usize::try_from(file_len.min(max_len)).unwrap_or(0);
+    let mut bytes = Vec::with_capacity(capacity);
     {
         use std::io::{Read, Seek};
         let mut f = &file;
@@ -259,64 +262,36 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
     }
     check_chunks(&bytes).map_err(|m| CloudError::format(path, m))?;
 
-    let image = match catch_unwind(AssertUnwindSafe(|| {
-        read()
-            .no_deep_data()
-            .largest_resolution_level()
-            .all_channels()
-            .all_layers()
-            .all_attributes()
-            .from_buffered(std::io::Cursor::new(bytes.as_slice()))
-    })) {
-        Ok(Ok(image)) => image,
-        Ok(Err(::exr::error::Error::Io(e))) => return Err(CloudError::io(path, e)),
-        Ok(Err(e)) => return Err(CloudError::format(path, format!("reading EXR pixels: {e}"))),
-        Err(_) => return Err(CloudError::format(path, "EXR decoder failed on this file")),
+    let names = layout.names();
+    let sample = if header
+        .channels
+        .list
+        .iter()
+        .any(|c| c.sample_type == ::exr::meta::attribute::SampleType::F16)
+    {
+        SampleType::F16
+    } else {
+        SampleType::F32
     };
-    let layer = image
-        .layer_data
-        .get(layer_index)
-        .ok_or_else(|| CloudError::format(path, "EXR layer missing in pixel data"))?;
-
-    let mut points = vec![[0.0f32; 3]; n];
-    let mut sample = SampleType::F32;
-    for (axis, name) in layout.names().iter().enumerate() {
-        let channel = layer
-            .channel_data
-            .list
+    // The decoder picks the first layer holding the three channels; when that is the layer
+    // chosen above (a layer of exactly these three), pixels are decoded straight into the
+    // points, with no per-channel copies of the whole image in between.
+    let first_holding = meta.headers.iter().position(|h| {
+        names
             .iter()
-            .find(|c| c.name.to_string() == *name)
-            .ok_or_else(|| CloudError::Channels {
-                path: path.to_path_buf(),
-                found: channel_names(&meta),
-            })?;
-        let len = channel.sample_data.len();
-        if len != n {
-            return Err(CloudError::format(
-                path,
-                format!("channel {name} has {len} samples, expected {n}"),
-            ));
-        }
-        match &channel.sample_data {
-            FlatSamples::F32(v) => {
-                for (p, &s) in points.iter_mut().zip(v) {
-                    p[axis] = s;
-                }
-            }
-            FlatSamples::F16(v) => {
-                sample = SampleType::F16;
-                for (p, s) in points.iter_mut().zip(v) {
-                    p[axis] = s.to_f32();
-                }
-            }
-            FlatSamples::U32(_) => {
-                return Err(CloudError::format(
-                    path,
-                    format!("channel {name} holds u32 samples; expected f32 or f16"),
-                ))
-            }
-        }
+            .all(|name| h.channels.list.iter().any(|c| c.name.to_string() == *name))
+    });
+    let points = if first_holding == Some(layer_index) {
+        decode_points(&bytes, names, width, height)
+    } else {
+        decode_points_any_layer(&bytes, layer_index, names, n)
     }
+    .map_err(|e| match e {
+        DecodeError::Exr(::exr::error::Error::Io(e)) => CloudError::io(path, e),
+        DecodeError::Exr(e) => CloudError::format(path, format!("reading EXR pixels: {e}")),
+        DecodeError::Panicked => CloudError::format(path, "EXR decoder failed on this file"),
+        DecodeError::Other(m) => CloudError::format(path, m),
+    })?;
     let mut cloud = StructuredCloud::new(width, height, points)?;
     let non_finite_points = cloud.sanitize_non_finite();
     Ok(LoadedCloud {
@@ -325,6 +300,120 @@ pub fn read_exr(path: &Path) -> Result<LoadedCloud, CloudError> {
         channels: layout,
         sample,
     })
+}
+
+enum DecodeError {
+    Exr(::exr::error::Error),
+    Panicked,
+    Other(String),
+}
+
+/// The pixels of the first layer holding `names` (X, Y, Z), as points in row-major order;
+/// `f16` samples are widened to `f32`.
+fn decode_points(
+    bytes: &[u8],
+    names: [&'static str; 3],
+    width: usize,
+    height: usize,
+) -> Result<Vec<[f32; 3]>, DecodeError> {
+    use ::exr::image::read::specific_channels::ReadSpecificChannel;
+    struct Grid {
+        width: usize,
+        points: Vec<[f32; 3]>,
+    }
+    let image = catch_unwind(AssertUnwindSafe(|| {
+        read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .specific_channels()
+            .required(names[0])
+            .required(names[1])
+            .required(names[2])
+            .collect_pixels(
+                |size: Vec2<usize>, _| Grid {
+                    width: size.x(),
+                    points: vec![[0.0; 3]; size.area()],
+                },
+                |grid: &mut Grid, at: Vec2<usize>, (x, y, z): (f32, f32, f32)| {
+                    if let Some(p) = grid.points.get_mut(at.y() * grid.width + at.x()) {
+                        *p = [x, y, z];
+                    }
+                },
+            )
+            .first_valid_layer()
+            .all_attributes()
+            .from_buffered(std::io::Cursor::new(bytes))
+    }))
+    .map_err(|_| DecodeError::Panicked)?
+    .map_err(DecodeError::Exr)?;
+    let grid = image.layer_data.channel_data.pixels;
+    let got = (grid.width, grid.points.len());
+    if got != (width, width * height) {
+        return Err(DecodeError::Other(format!(
+            "the decoded layer is {} x {} points, its header says {width} x {height}",
+            got.0,
+            got.1.checked_div(got.0).unwrap_or(0)
+        )));
+    }
+    Ok(grid.points)
+}
+
+/// The points of layer `layer_index`, every layer decoded (when an earlier layer holds the
+/// three channels among others, the decoder's first valid layer is not the one chosen).
+fn decode_points_any_layer(
+    bytes: &[u8],
+    layer_index: usize,
+    names: [&'static str; 3],
+    n: usize,
+) -> Result<Vec<[f32; 3]>, DecodeError> {
+    let image = catch_unwind(AssertUnwindSafe(|| {
+        read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .all_layers()
+            .all_attributes()
+            .from_buffered(std::io::Cursor::new(bytes))
+    }))
+    .map_err(|_| DecodeError::Panicked)?
+    .map_err(DecodeError::Exr)?;
+    let layer = image
+        .layer_data
+        .get(layer_index)
+        .ok_or_else(|| DecodeError::Other("EXR layer missing in pixel data".into()))?;
+    let mut points = vec![[0.0f32; 3]; n];
+    for (axis, name) in names.iter().enumerate() {
+        let channel = layer
+            .channel_data
+            .list
+            .iter()
+            .find(|c| c.name.to_string() == *name)
+            .ok_or_else(|| DecodeError::Other(format!("channel {name} missing in pixel data")))?;
+        let len = channel.sample_data.len();
+        if len != n {
+            return Err(DecodeError::Other(format!(
+                "channel {name} has {len} samples, expected {n}"
+            )));
+        }
+        match &channel.sample_data {
+            FlatSamples::F32(v) => {
+                for (p, &s) in points.iter_mut().zip(v) {
+                    p[axis] = s;
+                }
+            }
+            FlatSamples::F16(v) => {
+                for (p, s) in points.iter_mut().zip(v) {
+                    p[axis] = s.to_f32();
+                }
+            }
+            FlatSamples::U32(_) => {
+                return Err(DecodeError::Other(format!(
+                    "channel {name} holds u32 samples; expected f32 or f16"
+                )))
+            }
+        }
+    }
+    Ok(points)
 }
 
 /// A file may be at most this many times the uncompressed size of its layers' samples (plus

@@ -284,3 +284,57 @@ fn file_far_larger_than_its_header_says_is_refused() {
         "{msg}"
     );
 }
+
+/// A file of two layers: `first` (its channels, each sample `value`) and then the scan in
+/// channels `B`, `G`, `R`.
+fn two_layer_file(path: &std::path::Path, cloud: &StructuredCloud, first: &[&str], value: f32) {
+    use exr::prelude::*;
+    let (w, h) = (cloud.width(), cloud.height());
+    let n = w * h;
+    let other: SmallVec<[AnyChannel<FlatSamples>; 4]> = first
+        .iter()
+        .map(|name| AnyChannel::new(*name, FlatSamples::F32(vec![value; n])))
+        .collect();
+    let axis = |a: usize| FlatSamples::F32(cloud.points().iter().map(|p| p[a]).collect());
+    let scan: SmallVec<[AnyChannel<FlatSamples>; 4]> = (0..3)
+        .map(|a| AnyChannel::new(["B", "G", "R"][a], axis(a)))
+        .collect();
+    let layer = |name: &str, channels| {
+        Layer::new(
+            (w, h),
+            LayerAttributes::named(name),
+            Encoding::FAST_LOSSLESS,
+            AnyChannels::sort(channels),
+        )
+    };
+    let image = Image::from_layers(
+        ImageAttributes::new(IntegerBounds::from_dimensions((w, h))),
+        [layer("other", other), layer("scan", scan)]
+            .into_iter()
+            .collect::<Layers<_>>(),
+    );
+    image.write().to_file(path).unwrap();
+}
+
+#[test]
+fn the_scan_layer_is_read_when_an_earlier_layer_holds_its_channels_among_others() {
+    // The first layer holds B, G, R and A: not a scan (four channels). The decoder's first
+    // layer with B, G, R is that one; the scan is the second.
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = sample_cloud(19, 11);
+    let path = dir.path().join("two_layers.exr");
+    two_layer_file(&path, &cloud, &["A", "B", "G", "R"], 7.0);
+    let loaded = read_exr(&path).unwrap();
+    assert_eq!(loaded.cloud, cloud);
+    assert_eq!(loaded.channels, ChannelLayout::Bgr);
+}
+
+#[test]
+fn the_scan_layer_is_read_after_a_layer_of_other_channels() {
+    let dir = tempfile::tempdir().unwrap();
+    let cloud = sample_cloud(19, 11);
+    let path = dir.path().join("other_then_scan.exr");
+    two_layer_file(&path, &cloud, &["depth"], 7.0);
+    let loaded = read_exr(&path).unwrap();
+    assert_eq!(loaded.cloud, cloud);
+}

@@ -619,7 +619,7 @@ pub fn input_tensor(
     scratch: &mut Vec<[f32; 3]>,
     device: &Device,
 ) -> Result<(Tensor, Normalization)> {
-    if cloud.valid_count() == 0 {
+    if !cloud.points().iter().any(bin_cloud::is_valid_point) {
         bail!("the scan has no valid points");
     }
     let mut buf = vec![0f32; 3 * width * height];
@@ -648,6 +648,8 @@ pub const MIN_SCAN_POINTS: usize = 300;
 /// within [`binpose_geom::MAX_RANGE_MM`] of it.
 pub fn check_scan(cloud: &StructuredCloud) -> Result<()> {
     let range = binpose_geom::MAX_RANGE_MM as f32;
+    // Counting stops at the least needed: every solver calls this, and a full-resolution scan
+    // has millions of points.
     let in_front = cloud
         .points()
         .iter()
@@ -656,6 +658,7 @@ pub fn check_scan(cloud: &StructuredCloud) -> Result<()> {
                 && p[2] > 0.0
                 && (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() <= range
         })
+        .take(MIN_SCAN_POINTS)
         .count();
     let within = format!("in front of the camera (within {} m)", range / 1000.0);
     if in_front == 0 {
