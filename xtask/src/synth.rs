@@ -75,6 +75,12 @@ pub enum Stress {
     Dark,
     /// Oblique views: the camera 20-40 deg off the bin's axis, from far.
     Oblique,
+    /// Every bin flanged: a ledge 5-30 mm wide, 1-15 mm below the rim (a lip when near it).
+    Flange,
+    /// Every bin's walls drafted 2-5 deg.
+    Draft,
+    /// Every bin's outer corners rounded, radius 20-40 mm.
+    Rounded,
 }
 
 impl Stress {
@@ -86,6 +92,9 @@ impl Stress {
             Stress::Neighbour => "neighbour",
             Stress::Dark => "dark",
             Stress::Oblique => "oblique",
+            Stress::Flange => "flange",
+            Stress::Draft => "draft",
+            Stress::Rounded => "rounded",
         }
     }
 
@@ -125,6 +134,18 @@ impl Stress {
                 c.view.min_tilt_deg = 20.0;
                 c.view.max_tilt_deg = 40.0;
                 c.view.distance_mm = (1200.0, 2200.0);
+            }
+            Stress::Flange => {
+                c.construction.flange_probability = 1.0;
+                c.construction.flange_width_mm = (5.0, 30.0);
+            }
+            Stress::Draft => {
+                c.construction.draft_probability = 1.0;
+                c.construction.draft_deg = (2.0, 5.0);
+            }
+            Stress::Rounded => {
+                c.construction.rounded_probability = 1.0;
+                c.construction.corner_radius_mm = Some((20.0, 40.0));
             }
         }
     }

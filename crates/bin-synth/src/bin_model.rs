@@ -77,26 +77,83 @@ pub struct Solid {
     pub shape: Shape,
 }
 
+/// How bins are built: the probability and the range of each construction feature. The
+/// default is the generator's (every dataset and the training stream); the stress sets of
+/// `cargo xtask synth --stress` raise one feature each.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Construction {
+    /// Probability that the walls are drafted.
+    pub draft_probability: f64,
+    /// Range of the draft of drafted walls, degrees.
+    pub draft_deg: (f64, f64),
+    /// Probability that the vertical outer corners are rounded.
+    pub rounded_probability: f64,
+    /// Range of the radius of rounded corners, mm; `None`: from the wall thickness to three
+    /// times it, at most 30 mm.
+    pub corner_radius_mm: Option<(f64, f64)>,
+    /// Probability of a rim flange.
+    pub flange_probability: f64,
+    /// Range of the flange's width out of the wall, mm.
+    pub flange_width_mm: (f64, f64),
+}
+
+impl Default for Construction {
+    fn default() -> Self {
+        Self {
+            draft_probability: 0.6,
+            draft_deg: (0.0, 4.0),
+            rounded_probability: 0.5,
+            corner_radius_mm: None,
+            flange_probability: 0.5,
+            flange_width_mm: (5.0, 25.0),
+        }
+    }
+}
+
+/// A value drawn from `[lo, hi)`, or `lo` when the range is empty (no panic on a degenerate
+/// configuration).
+fn draw(rng: &mut impl Rng, (lo, hi): (f64, f64)) -> f64 {
+    if hi > lo {
+        rng.random_range(lo..hi)
+    } else {
+        lo
+    }
+}
+
 impl BinModel {
     /// A model with the given outer dimensions and a random construction drawn from `rng`.
     pub fn with_dims(id: u32, dims_mm: [f64; 3], rng: &mut impl Rng) -> Self {
+        Self::built(id, dims_mm, &Construction::default(), rng)
+    }
+
+    /// A model with the given outer dimensions, its construction drawn from `rng` as `how`
+    /// says. A corner radius is at most half the width, less the wall.
+    pub fn built(id: u32, dims_mm: [f64; 3], how: &Construction, rng: &mut impl Rng) -> Self {
         let [length_mm, width_mm, height_mm] = dims_mm;
         let wall_mm: f64 = rng.random_range(3.0..10.0);
-        let draft_deg = if rng.random_bool(0.6) {
-            rng.random_range(0.0..4.0)
+        let draft_deg = if rng.random_bool(how.draft_probability.clamp(0.0, 1.0)) {
+            draw(rng, how.draft_deg)
         } else {
             0.0
         };
-        let corner_radius_mm = if rng.random_bool(0.5) {
-            rng.random_range(wall_mm..(wall_mm * 3.0).max(wall_mm + 1.0).min(30.0))
+        let corner_radius_mm = if rng.random_bool(how.rounded_probability.clamp(0.0, 1.0)) {
+            let range = how
+                .corner_radius_mm
+                .unwrap_or((wall_mm, (wall_mm * 3.0).max(wall_mm + 1.0).min(30.0)));
+            draw(rng, range)
+                .min(0.5 * length_mm.min(width_mm) - wall_mm)
+                .max(0.0)
         } else {
             0.0
         };
-        let flange = rng.random_bool(0.5).then(|| Flange {
-            width_mm: rng.random_range(5.0..25.0),
-            thickness_mm: rng.random_range(3.0..8.0),
-            drop_mm: rng.random_range(1.0..15.0_f64).min(height_mm * 0.2),
-        });
+        let flange = rng
+            .random_bool(how.flange_probability.clamp(0.0, 1.0))
+            .then(|| Flange {
+                width_mm: draw(rng, how.flange_width_mm),
+                thickness_mm: rng.random_range(3.0..8.0),
+                drop_mm: rng.random_range(1.0..15.0_f64).min(height_mm * 0.2),
+            });
         Self {
             id,
             length_mm,
@@ -112,16 +169,26 @@ impl BinModel {
 
     /// Published model `id` (0..=10) with a random construction; `None` for other ids.
     pub fn published(id: u32, rng: &mut impl Rng) -> Option<Self> {
+        Self::published_built(id, &Construction::default(), rng)
+    }
+
+    /// [`BinModel::published`], built as `how` says.
+    pub fn published_built(id: u32, how: &Construction, rng: &mut impl Rng) -> Option<Self> {
         let dims = *PUBLISHED_BIN_DIMS_MM.get(id as usize)?;
-        Some(Self::with_dims(id, dims, rng))
+        Some(Self::built(id, dims, how, rng))
     }
 
     /// A model with random outer dimensions (length >= width) and construction.
     pub fn random(id: u32, rng: &mut impl Rng) -> Self {
+        Self::random_built(id, &Construction::default(), rng)
+    }
+
+    /// [`BinModel::random`], built as `how` says.
+    pub fn random_built(id: u32, how: &Construction, rng: &mut impl Rng) -> Self {
         let a = rng.random_range(RANDOM_LENGTH_MM.0..RANDOM_LENGTH_MM.1);
         let b = rng.random_range(RANDOM_WIDTH_MM.0..RANDOM_WIDTH_MM.1);
         let h = rng.random_range(RANDOM_HEIGHT_MM.0..RANDOM_HEIGHT_MM.1);
-        Self::with_dims(id, [a.max(b), a.min(b), h], rng)
+        Self::built(id, [a.max(b), a.min(b), h], how, rng)
     }
 
     /// Outer (length, width, height), mm.
@@ -292,6 +359,75 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn construction_features_follow_their_configuration() {
+        let how = Construction {
+            draft_probability: 1.0,
+            draft_deg: (2.0, 5.0),
+            rounded_probability: 1.0,
+            corner_radius_mm: Some((20.0, 40.0)),
+            flange_probability: 1.0,
+            flange_width_mm: (5.0, 30.0),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for i in 0..200 {
+            let m = BinModel::random_built(i, &how, &mut rng);
+            assert!((2.0..5.0).contains(&m.draft_deg), "{m:?}");
+            assert!((20.0..40.0).contains(&m.corner_radius_mm), "{m:?}");
+            let f = m.flange.unwrap();
+            assert!((5.0..30.0).contains(&f.width_mm), "{m:?}");
+        }
+        // None of them: plain bins.
+        let plain = Construction {
+            draft_probability: 0.0,
+            rounded_probability: 0.0,
+            flange_probability: 0.0,
+            ..Construction::default()
+        };
+        for i in 0..50 {
+            let m = BinModel::random_built(i, &plain, &mut rng);
+            assert_eq!(
+                (m.draft_deg, m.corner_radius_mm, m.flange),
+                (0.0, 0.0, None)
+            );
+        }
+        // A corner radius never exceeds what the top can hold, an empty range is its low end.
+        let huge = Construction {
+            corner_radius_mm: Some((500.0, 500.0)),
+            rounded_probability: 1.0,
+            ..Construction::default()
+        };
+        let m = BinModel::built(1, [300.0, 200.0, 100.0], &huge, &mut rng);
+        assert!(m.corner_radius_mm <= 100.0 - m.wall_mm && m.corner_radius_mm > 0.0);
+    }
+
+    #[test]
+    fn the_default_construction_draws_as_before() {
+        // Every dataset and the training stream depend on these draws: a model from a fixed
+        // seed, pinned (the values of the generator before `Construction` existed).
+        let m = BinModel::with_dims(5, [500.0, 300.0, 200.0], &mut ChaCha8Rng::seed_from_u64(15));
+        let f = m.flange.unwrap();
+        let got = [
+            m.wall_mm,
+            m.floor_mm,
+            m.draft_deg,
+            m.corner_radius_mm,
+            f.width_mm,
+            f.thickness_mm,
+            f.drop_mm,
+        ];
+        let want = [
+            8.555361798860478,
+            8.771397378550873,
+            1.3362819652075855,
+            14.857520754474258,
+            17.407890845147737,
+            3.5187408922126147,
+            7.420989425333223,
+        ];
+        assert_eq!(got, want);
+    }
 
     #[test]
     fn published_edges_match_the_catalog_convention() {

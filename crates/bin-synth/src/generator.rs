@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::bin_model::{BinModel, PUBLISHED_BIN_DIMS_MM};
+use crate::bin_model::{BinModel, Construction, PUBLISHED_BIN_DIMS_MM};
 use crate::camera::Intrinsics;
 use crate::render::{
     canonicalise_transform, isometry_to_rows, rim_in_view_fraction, sample_camera,
@@ -30,6 +30,9 @@ pub struct SynthConfig {
     pub sensor: SensorConfig,
     /// Probability that a scene uses one of the 11 published bin sizes (else a random size).
     pub published_model_probability: f64,
+    /// How the scene's bin is built (absent in an older configuration: the default).
+    #[serde(default)]
+    pub construction: Construction,
 }
 
 impl SynthConfig {
@@ -41,6 +44,7 @@ impl SynthConfig {
             view: ViewConfig::default(),
             sensor: SensorConfig::default(),
             published_model_probability: 0.35,
+            construction: Construction::default(),
         }
     }
 }
@@ -102,9 +106,11 @@ pub fn choose_model(
             None => rng.random(),
         };
         let mut style_rng = ChaCha8Rng::seed_from_u64(style);
-        BinModel::published(id, &mut style_rng).unwrap_or_else(|| BinModel::random(random_id, rng))
+        let how = &cfg.construction;
+        BinModel::published_built(id, how, &mut style_rng)
+            .unwrap_or_else(|| BinModel::random_built(random_id, how, rng))
     } else {
-        BinModel::random(random_id, rng)
+        BinModel::random_built(random_id, &cfg.construction, rng)
     }
 }
 

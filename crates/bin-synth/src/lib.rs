@@ -34,7 +34,7 @@ pub mod sensor;
 pub mod stream;
 
 pub use bin_cloud::ExrCompression;
-pub use bin_model::BinModel;
+pub use bin_model::{BinModel, Construction};
 pub use camera::Intrinsics;
 pub use dataset::{write_dataset, DatasetReport, DatasetSpec};
 pub use generator::{
