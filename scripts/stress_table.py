@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 METHODS = ["letr3d-paper", "letr3d-robust", "letr3d-refined", "classic", "classic-refined"]
-ORDER = ["close", "tall-clutter", "neighbour", "dark", "oblique"]
+ORDER = ["close", "tall-clutter", "neighbour", "dark", "oblique", "flange", "draft", "rounded"]
 
 
 def fmt(values):
