@@ -643,9 +643,25 @@ pub fn robust_pose_from_segments(
     // consensus rectangle (within [`FOURTH_SIDE_GATE_MM`]): a side seen centimetres off (the
     // network's segments) still halves the error of the centre along its axis, which the
     // consensus fit would place from the opposite side and the size alone.
+    let rect_cfg = RectFitConfig {
+        angle_tolerance_deg: config
+            .angle_tolerance_deg
+            .max(RectFitConfig::default().angle_tolerance_deg),
+        ..RectFitConfig::default()
+    };
     if let Ok(fit) = &consensus {
         if fit.inliers.len() >= CONSENSUS_MIN_INLIERS && !near_miss(&all, fit, bin_height_mm) {
-            return Ok(fit.clone());
+            let mut fit = fit.clone();
+            if top.is_some() {
+                fit.pose = centred_between_sides(
+                    &cands,
+                    &fit.pose,
+                    fit.top_size_mm,
+                    bin_height_mm,
+                    &rect_cfg,
+                );
+            }
+            return Ok(fit);
         }
     }
     let best4: Vec<usize> = (0..segs.len().min(crate::PAPER_SEGMENTS)).collect();
@@ -662,12 +678,6 @@ pub fn robust_pose_from_segments(
             starts.push((p, crate::topsize::top_guess_from_segments(&p, &ss, &sw)));
         }
     }
-    let rect_cfg = RectFitConfig {
-        angle_tolerance_deg: config
-            .angle_tolerance_deg
-            .max(RectFitConfig::default().angle_tolerance_deg),
-        ..RectFitConfig::default()
-    };
     if starts.is_empty() {
         return Err(GeomError::NoPlane {
             reason: "the segments span no plane (collinear or coincident)".to_string(),
@@ -700,13 +710,73 @@ pub fn robust_pose_from_segments(
         })
         .min_by(|a, b| a.0.total_cmp(&b.0))
         .map(|(_, f)| *f);
-    let Some(fit) = best else {
+    let Some(mut fit) = best else {
         return Err(GeomError::NoRectangle {
             reason: "no segment runs along a side of any hypothesis".to_string(),
         });
     };
+    if top.is_some() {
+        fit.pose = centred_between_sides(&cands, &fit.pose, fit.top_mm, bin_height_mm, &rect_cfg);
+    }
     Ok(finish_fit(&fit, &all, bin_height_mm))
 }
+
+/// The known-size fit's centre moved to the centre of a fit with the size free (from the same
+/// pose) of the four best segments, when they lie one on each side of it and its size is
+/// within [`CENTRED_SIZE_TOLERANCE`] of the given one: midway between opposite sides. With the size given, segments on two opposite sides that lie closer together (or
+/// farther apart) than the size cannot both fit, and the robust loss snaps the rectangle onto
+/// one of them, the whole difference off; the network's sides are commonly off that way on
+/// both sides alike, so midway is the better guess (the paper's closed form averages the
+/// corners for the same reason).
+fn centred_between_sides(
+    cands: &[Weighted],
+    pose: &Pose,
+    top_mm: [f64; 2],
+    bin_height_mm: f64,
+    cfg: &RectFitConfig,
+) -> Pose {
+    // The four best candidates only, one on each side: with the size free a fit stretches to
+    // take in a distractor beside a side, which the given size keeps out.
+    let best = &cands[..cands.len().min(crate::PAPER_SEGMENTS)];
+    if best.len() < crate::PAPER_SEGMENTS {
+        return *pose;
+    }
+    let Some(free) = fit_rectangle(best, pose, None, top_mm, bin_height_mm, cfg) else {
+        return *pose;
+    };
+    let mut on = [0usize; 4];
+    for (i, c) in best.iter().enumerate() {
+        if free.inlier_mask & (1 << i) == 0 {
+            return *pose;
+        }
+        match crate::rectfit::side_of(
+            &c.seg,
+            &free.pose,
+            free.top_mm,
+            bin_height_mm,
+            cfg.angle_tolerance_deg,
+            3.0 * free.scale_mm,
+        ) {
+            Some(side) => on[side] += 1,
+            None => return *pose,
+        }
+    }
+    let fits_size = (0..2).all(|a| {
+        (1.0 - CENTRED_SIZE_TOLERANCE..=1.0 + CENTRED_SIZE_TOLERANCE)
+            .contains(&(free.top_mm[a] / top_mm[a]))
+    });
+    if on != [1; 4] || !fits_size {
+        return *pose;
+    }
+    let (x, y, _) = pose.axes();
+    let delta = free.pose.translation_mm - pose.translation_mm;
+    let shift = x * x.dot(&delta) + y * y.dot(&delta);
+    Pose::new(pose.rotation, pose.translation_mm + shift)
+}
+
+/// How far (relative) the four best segments' free-size rectangle may differ from the given
+/// size for [`centred_between_sides`] to take its centre.
+const CENTRED_SIZE_TOLERANCE: f64 = 0.3;
 
 /// Fewest segments on the consensus rectangle for it to stand without competition.
 pub const CONSENSUS_MIN_INLIERS: usize = 3;

@@ -229,6 +229,31 @@ fn paper_and_robust(
     (tally(&paper), tally(&robust))
 }
 
+/// The four top edges of trial `t` with its sides at `[+x, -x, +y, -y]` (bin frame, mm) at
+/// height `z`, each corner jittered by up to `noise` mm per coordinate, in the camera frame.
+fn sides_at(
+    t: &Trial,
+    [xp, xm, yp, ym]: [f64; 4],
+    z: f64,
+    noise: f64,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Vec<Segment3> {
+    let iso = t.pose.isometry();
+    let mut corner = |x: f64, y: f64| {
+        let mut q = Point3::new(x, y, z);
+        for v in q.coords.iter_mut() {
+            *v += rng.random_range(-noise..noise);
+        }
+        iso * q
+    };
+    vec![
+        Segment3::new(corner(xp, ym), corner(xp, yp)),
+        Segment3::new(corner(xm, ym), corner(xm, yp)),
+        Segment3::new(corner(xm, yp), corner(xp, yp)),
+        Segment3::new(corner(xm, ym), corner(xp, ym)),
+    ]
+}
+
 /// Four edges each 30 mm off (the consensus gates reject most such sets): never a failure,
 /// the mean rotation error no worse than the paper's procedure and the mean translation error
 /// within 5% of it (measured: 10.65 mm against 10.58, 3.21 deg against 3.61).
@@ -261,26 +286,35 @@ fn sides_off_as_a_whole_use_all_four() {
             t.dims.height_mm / 2.0,
         );
         let off: Vec<f64> = (0..4).map(|_| rng.random_range(-25.0..25.0)).collect();
-        let (xp, xm, yp, ym) = (hl + off[0], -(hl + off[1]), hw + off[2], -(hw + off[3]));
-        let iso = t.pose.isometry();
-        let mut corner = |x: f64, y: f64| {
-            let mut q = Point3::new(x, y, z);
-            for v in q.coords.iter_mut() {
-                *v += rng.random_range(-2.0..2.0);
-            }
-            iso * q
-        };
-        let segs = vec![
-            Segment3::new(corner(xp, ym), corner(xp, yp)),
-            Segment3::new(corner(xm, ym), corner(xm, yp)),
-            Segment3::new(corner(xm, yp), corner(xp, yp)),
-            Segment3::new(corner(xm, ym), corner(xp, ym)),
-        ];
-        (segs, t.scores.clone())
+        let sides = [hl + off[0], -(hl + off[1]), hw + off[2], -(hw + off[3])];
+        (sides_at(t, sides, z, 2.0, rng), t.scores.clone())
     });
     assert_eq!(r.failures, 0);
     assert!(
         r.mean_te_mm <= 1.03 * p.mean_te_mm && r.median_re_deg <= p.median_re_deg,
+        "robust {r:?} vs paper {p:?}"
+    );
+}
+
+/// The four sides seen inset alike (the rectangle they make 10-20% short along the length,
+/// centred on the bin's): the given size cannot fit both short sides, and the result is centred
+/// between them, not snapped onto one (the paper's closed form averages them the same way).
+#[test]
+fn sides_seen_inset_alike_centre_between_them() {
+    let (p, r) = paper_and_robust(29, 100, |t, rng| {
+        let (hl, hw, z) = (
+            t.dims.length_mm / 2.0,
+            t.dims.width_mm / 2.0,
+            t.dims.height_mm / 2.0,
+        );
+        let inset = rng.random_range(0.1..0.2) * t.dims.length_mm / 2.0;
+        let sides = [hl - inset, -(hl - inset), hw, -hw];
+        (sides_at(t, sides, z, 1.0, rng), t.scores.clone())
+    });
+    assert_eq!(r.failures, 0);
+    // Snapped onto one short side, the centre would be 15-40 mm off.
+    assert!(
+        r.mean_te_mm <= 5.0 && r.mean_te_mm <= p.mean_te_mm + 1.0,
         "robust {r:?} vs paper {p:?}"
     );
 }
