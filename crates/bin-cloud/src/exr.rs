@@ -308,6 +308,13 @@ enum DecodeError {
     Other(String),
 }
 
+/// Runs a decoder on untrusted bytes: its error, or a panic inside it, as a [`DecodeError`].
+fn guarded<T>(decode: impl FnOnce() -> ::exr::error::Result<T>) -> Result<T, DecodeError> {
+    catch_unwind(AssertUnwindSafe(decode))
+        .map_err(|_| DecodeError::Panicked)?
+        .map_err(DecodeError::Exr)
+}
+
 /// The pixels of the first layer holding `names` (X, Y, Z), as points in row-major order;
 /// `f16` samples are widened to `f32`.
 fn decode_points(
@@ -321,7 +328,7 @@ fn decode_points(
         width: usize,
         points: Vec<[f32; 3]>,
     }
-    let image = catch_unwind(AssertUnwindSafe(|| {
+    let image = guarded(|| {
         read()
             .no_deep_data()
             .largest_resolution_level()
@@ -343,9 +350,7 @@ fn decode_points(
             .first_valid_layer()
             .all_attributes()
             .from_buffered(std::io::Cursor::new(bytes))
-    }))
-    .map_err(|_| DecodeError::Panicked)?
-    .map_err(DecodeError::Exr)?;
+    })?;
     let grid = image.layer_data.channel_data.pixels;
     let got = (grid.width, grid.points.len());
     if got != (width, width * height) {
@@ -366,7 +371,7 @@ fn decode_points_any_layer(
     names: [&'static str; 3],
     n: usize,
 ) -> Result<Vec<[f32; 3]>, DecodeError> {
-    let image = catch_unwind(AssertUnwindSafe(|| {
+    let image = guarded(|| {
         read()
             .no_deep_data()
             .largest_resolution_level()
@@ -374,9 +379,7 @@ fn decode_points_any_layer(
             .all_layers()
             .all_attributes()
             .from_buffered(std::io::Cursor::new(bytes))
-    }))
-    .map_err(|_| DecodeError::Panicked)?
-    .map_err(DecodeError::Exr)?;
+    })?;
     let layer = image
         .layer_data
         .get(layer_index)

@@ -723,11 +723,13 @@ pub fn robust_pose_from_segments(
 
 /// The known-size fit's centre moved to the centre of a fit with the size free (from the same
 /// pose) of the four best segments, when they lie one on each side of it and its size is
-/// within [`CENTRED_SIZE_TOLERANCE`] of the given one: midway between opposite sides. With the size given, segments on two opposite sides that lie closer together (or
-/// farther apart) than the size cannot both fit, and the robust loss snaps the rectangle onto
-/// one of them, the whole difference off; the network's sides are commonly off that way on
-/// both sides alike, so midway is the better guess (the paper's closed form averages the
-/// corners for the same reason).
+/// within [`CENTRED_SIZE_TOLERANCE`] of the given one: midway between opposite sides.
+///
+/// With the size given, segments on two opposite sides that lie closer together (or farther
+/// apart) than the size cannot both fit, and the robust loss snaps the rectangle onto one of
+/// them, the whole difference off; the network's sides are commonly off that way on both
+/// sides alike, so midway is the better guess (the paper's closed form averages the corners
+/// for the same reason).
 fn centred_between_sides(
     cands: &[Weighted],
     pose: &Pose,
