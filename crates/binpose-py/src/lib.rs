@@ -375,6 +375,13 @@ impl Prediction {
         self.report.top_source.kind()
     }
 
+    /// Height (mm) of the posed bin's lowest bottom corner above the support the scan shows
+    /// beside it, or None when none is seen; more than 5 mm below 0, the pose is not reliable.
+    #[getter]
+    fn support_mm(&self) -> Option<f64> {
+        self.report.support_mm
+    }
+
     /// A warning about the estimate, or None.
     #[getter]
     fn note(&self) -> Option<String> {

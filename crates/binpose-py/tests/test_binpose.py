@@ -85,6 +85,7 @@ def test_predict_equals_cli_json(cli, tmp_path, scans, est, with_top):
         assert p.solver == want["solver"] and p.reliable == want["reliable"]
         assert p.residual_mm == pytest.approx(want["residual_mm"])
         assert p.top_source == want["top_source"]["kind"]
+        assert p.support_mm == (None if want["support_mm"] is None else pytest.approx(want["support_mm"]))
         if with_top:
             assert p.top_mm == pytest.approx(sorted(top, reverse=True))
 

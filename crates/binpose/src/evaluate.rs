@@ -43,6 +43,8 @@ pub struct Quality {
     pub coverage: Option<f64>,
     /// The top size the pose used (mm), when known.
     pub top_mm: Option<[f64; 2]>,
+    /// The support's height above the posed bottom face (mm), when the scan shows one.
+    pub support_mm: Option<f64>,
 }
 
 /// What the solvers are told of the bin's size in an evaluation.
@@ -189,6 +191,7 @@ pub fn evaluate_with(
                                 fit_score: e.fit.map(|f| f.score),
                                 coverage: e.fit.map(|f| f.coverage),
                                 top_mm: e.top_mm,
+                                support_mm: e.support_mm,
                             },
                         },
                         Err(err) => SolverOutcome::Failed(format!("errors: {err}")),
@@ -513,7 +516,7 @@ fn csv_field(s: &str) -> String {
 
 /// The CSV columns after the method's name.
 const CSV_TAIL: &str =
-    "e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,fit_score,coverage,reliable,top_length_mm,top_width_mm,failure";
+    "e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,fit_score,coverage,reliable,top_length_mm,top_width_mm,support_mm,failure";
 
 /// One per-scan CSV row: `scene,scan_id,name,` then [`CSV_TAIL`].
 fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverOutcome, ms: f64) {
@@ -525,7 +528,7 @@ fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverO
             residual_mm,
             quality,
         } => out.push_str(&format!(
-            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},{},{},{},{},{},\n",
+            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},{},{},{},{},{},{},\n",
             errors.e_te_cm,
             errors.e_re_deg,
             errors.e_re_nosym_deg,
@@ -534,9 +537,10 @@ fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverO
             quality.reliable,
             opt(quality.top_mm.map(|t| t[0]), 1),
             opt(quality.top_mm.map(|t| t[1]), 1),
+            opt(quality.support_mm, 1),
         )),
         SolverOutcome::Failed(why) => out.push_str(&format!(
-            "{scene},{scan_id},{name},,,,,{ms:.2},,,,,,{}\n",
+            "{scene},{scan_id},{name},,,,,{ms:.2},,,,,,,{}\n",
             csv_field(why)
         )),
     }

@@ -159,12 +159,25 @@ pub struct Estimate {
     /// A warning about the estimate (e.g. refinement could not improve its start, or the
     /// solver asked for failed and another one gave the pose).
     pub note: Option<String>,
+    /// Height (mm) of the posed bin's lowest bottom corner above the support the scan shows
+    /// beside it ([`support_offset_mm`]): near 0 for a right pose of a bin resting on the floor
+    /// or a pallet, negative when the pose sinks into the support (too low: not reliable,
+    /// [`RELIABLE_MAX_SINK_MM`]); `None` when the scan shows no support there (out of view, a
+    /// stand narrower than the bin) or the top size is unknown.
+    pub support_mm: Option<f64>,
 }
 
 /// A pose is reliable when the rim's fit score ([`FitQuality::score`]) is at least this...
 pub const RELIABLE_MIN_SCORE: f64 = 0.7;
 /// ... and the fraction of the outline covered by rim points at least this.
 pub const RELIABLE_MIN_COVERAGE: f64 = 0.7;
+
+/// A pose whose bottom sinks more than this (mm) below the support the scan shows beside it
+/// ([`Estimate::support_mm`] below minus this) is not reliable: a bin cannot stand in its
+/// support, so its top is not the bin's rim at the given height but lower (a flange below the
+/// rim, the contents). (A bottom above the support is allowed: feet, a stand, or a bin not
+/// resting flat.) Tuned on the validation split and the stress sets' validation twins.
+pub const RELIABLE_MAX_SINK_MM: f64 = 5.0;
 
 /// Whether a fit passes the reliability thresholds.
 pub fn is_reliable(fit: Option<&FitQuality>) -> bool {
@@ -683,7 +696,7 @@ pub fn solve(
 ) -> Result<Estimate> {
     check_scan(cloud)?;
     let segments = dets.segments();
-    match solver {
+    let e = match solver {
         SolverKind::Paper => {
             let pose = pose_from_segments(&segments, &dets.scores, size.height_mm)?;
             let top: Vec<Segment3> = segments.iter().take(4).copied().collect();
@@ -704,6 +717,7 @@ pub fn solve(
                     fit: None,
                     reliable: false,
                     note: None,
+                    support_mm: None,
                 },
             ))
         }
@@ -726,11 +740,160 @@ pub fn solve(
                     fit: None,
                     reliable: false,
                     note: None,
+                    support_mm: None,
                 },
             ))
         }
         SolverKind::Refined => refine(dets, size, cloud),
+    }?;
+    Ok(supported(cloud, size.height_mm, e))
+}
+
+/// Sets an estimate's `support_mm` and clears `reliable` when the pose's bottom sinks more
+/// than [`RELIABLE_MAX_SINK_MM`] below the support.
+fn supported(cloud: &StructuredCloud, height_mm: f64, mut e: Estimate) -> Estimate {
+    if let Some(top) = e.top_mm {
+        e.support_mm = support_offset_mm(cloud, &e.pose, top, height_mm);
+        if e.support_mm.is_some_and(|s| s < -RELIABLE_MAX_SINK_MM) {
+            e.reliable = false;
+        }
     }
+    e
+}
+
+/// Points this far beyond the posed outline (mm, nearest side) are the support's candidates.
+const SUPPORT_RING_MM: (f64, f64) = (40.0, 200.0);
+/// The support is looked for this far (mm) above and below the posed bottom face.
+const SUPPORT_REACH_MM: f64 = 60.0;
+/// Inlier distance (mm) of the support plane.
+const SUPPORT_TOLERANCE_MM: f64 = 3.0;
+/// The support plane slopes at most this much (tan of 10 degrees) against the bin's bottom.
+const SUPPORT_MAX_SLOPE: f64 = 0.176;
+/// A support plane holds at least this many of the sampled points (and a tenth of the ring's).
+const SUPPORT_MIN_POINTS: usize = 50;
+
+/// The height (mm) of the posed bin's lowest bottom corner above the support the scan shows
+/// beside it: a plane (RANSAC, 3 mm inliers, sloping at most 10 degrees against the bottom
+/// face) through the points 40-200 mm outside the posed top outline (`top_mm`, length on x)
+/// and within 60 mm of the bottom face, when it holds at least 50 of the sampled points and a
+/// tenth of those in the ring. A bin resting on a floor, a table or a pallet (level or not)
+/// touches it with its lowest corner: 0 (noise aside) when its pose is right; a pose whose top
+/// is a flange below the rim, the contents or a neighbour has its bottom that far from it.
+/// `None` when the scan shows no such plane (the floor out of view, a stand narrower than the
+/// bin, the bin on a support more than 60 mm from its posed bottom): no evidence either way.
+pub fn support_offset_mm(
+    cloud: &StructuredCloud,
+    pose: &Pose,
+    top_mm: [f64; 2],
+    height_mm: f64,
+) -> Option<f64> {
+    let inv = pose.isometry().inverse();
+    let (hx, hy, bottom) = (top_mm[0] / 2.0, top_mm[1] / 2.0, -height_mm / 2.0);
+    let pts = cloud.points();
+    let stride = pts.len().div_ceil(60_000).max(1);
+    let mut ring = 0usize;
+    let mut near: Vec<[f64; 3]> = Vec::new();
+    for p in pts.iter().step_by(stride) {
+        if !bin_cloud::is_valid_point(p) {
+            continue;
+        }
+        let q = inv * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let out = (q.x.abs() - hx).max(q.y.abs() - hy);
+        if !(SUPPORT_RING_MM.0..=SUPPORT_RING_MM.1).contains(&out) {
+            continue;
+        }
+        ring += 1;
+        let h = q.z - bottom;
+        if h.abs() <= SUPPORT_REACH_MM {
+            near.push([q.x, q.y, h]);
+        }
+    }
+    let need = SUPPORT_MIN_POINTS.max(ring / 10);
+    if near.len() < need {
+        return None;
+    }
+    let sample: Vec<[f64; 3]> = near
+        .iter()
+        .step_by(near.len().div_ceil(3000).max(1))
+        .copied()
+        .collect();
+    let inliers = |plane: &[f64; 3]| {
+        let [a, b, c] = *plane;
+        sample
+            .iter()
+            .filter(|p| (p[2] - (a * p[0] + b * p[1] + c)).abs() <= SUPPORT_TOLERANCE_MM)
+            .count()
+    };
+    // RANSAC over triples drawn by a fixed sequence (deterministic per scan).
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = |n: usize| {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 33) as usize) % n
+    };
+    let mut best: Option<([f64; 3], usize)> = None;
+    for _ in 0..300 {
+        let (p, q, r) = (
+            sample[next(sample.len())],
+            sample[next(sample.len())],
+            sample[next(sample.len())],
+        );
+        let Some(plane) = plane_through(&[p, q, r]) else {
+            continue;
+        };
+        if plane[0].hypot(plane[1]) > SUPPORT_MAX_SLOPE {
+            continue;
+        }
+        let n = inliers(&plane);
+        if best.is_none_or(|b| n > b.1) {
+            best = Some((plane, n));
+        }
+    }
+    let (plane, _) = best?;
+    // Least squares over the inliers among all the near points.
+    let tol = SUPPORT_TOLERANCE_MM;
+    let inl: Vec<[f64; 3]> = near
+        .iter()
+        .filter(|p| (p[2] - (plane[0] * p[0] + plane[1] * p[1] + plane[2])).abs() <= tol)
+        .copied()
+        .collect();
+    if inl.len() < need {
+        return None;
+    }
+    let [a, b, c] = plane_through(&inl).unwrap_or(plane);
+    (a.hypot(b) <= SUPPORT_MAX_SLOPE).then(|| {
+        [(hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy)]
+            .iter()
+            .map(|&(x, y)| -(a * x + b * y + c))
+            .fold(f64::INFINITY, f64::min)
+    })
+}
+
+/// The least-squares plane `h = a x + b y + c` through points `[x, y, h]` (three or more, not
+/// on one line), as `[a, b, c]`.
+fn plane_through(points: &[[f64; 3]]) -> Option<[f64; 3]> {
+    let n = points.len() as f64;
+    let mean = points.iter().fold([0.0; 3], |m, p| {
+        [m[0] + p[0] / n, m[1] + p[1] / n, m[2] + p[2] / n]
+    });
+    let (mut sxx, mut sxy, mut syy, mut sxh, mut syh) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for p in points {
+        let (x, y, h) = (p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]);
+        sxx += x * x;
+        sxy += x * y;
+        syy += y * y;
+        sxh += x * h;
+        syh += y * h;
+    }
+    let det = sxx * syy - sxy * sxy;
+    if det.is_nan() || det.abs() <= 1e-9 * (sxx * syy).max(1e-12) {
+        return None;
+    }
+    let a = (sxh * syy - syh * sxy) / det;
+    let b = (syh * sxx - sxh * sxy) / det;
+    let plane = [a, b, mean[2] - a * mean[0] - b * mean[1]];
+    plane.iter().all(|v| v.is_finite()).then_some(plane)
 }
 
 /// The solver asked for, or when it fails the next one down (refined, robust, paper): a pose
@@ -838,6 +1001,10 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         Err(_) if guessed.is_empty() => "gave no starting pose",
         Err(_) => "gave no fit to the scan",
     };
+    let sinks = |r: &(binpose_geom::refine::Refinement, [f64; 2], TopSource)| {
+        support_offset_mm(cloud, &r.0.pose, r.1, size.height_mm)
+            .is_some_and(|s| s < -RELIABLE_MAX_SINK_MM)
+    };
     let weak = from_segments
         .as_ref()
         .map_or(true, |r| cfg.is_weak(&r.0.fit));
@@ -864,8 +1031,46 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             }
         }
     };
+    // Still sunk into the support: its top is a level below the rim (a flange as wide as the
+    // ring holds more points than the rim's thin top face). Lifted onto the support's height
+    // plus the bin's and refined there with a plane search that reaches no lower, the rim is
+    // found; the lifted result wins when it no longer sinks.
+    let mut lifted_mm = None;
+    let (r, top, top_source) = match support_offset_mm(cloud, &r.pose, top, size.height_mm) {
+        Some(sunk) if sunk < -RELIABLE_MAX_SINK_MM => {
+            let up = r.pose.axes().2;
+            let lifted = Pose::new(r.pose.rotation, r.pose.translation_mm - up * sunk);
+            let at_rim = RefineConfig {
+                height_band_mm: LIFTED_BAND_MM,
+                max_tilt_deg: SCAN_START_TILT_DEG,
+                ..cfg.clone()
+            };
+            // With the top measured, the rim's top face may lie a flange's width inside the
+            // sunk pose's outline, beyond the measurement's reach: guesses inset too.
+            let guesses: Vec<(Pose, Option<[f64; 2]>)> = LIFTED_INSETS_MM
+                .iter()
+                .filter(|_| size.top_mm.is_none())
+                .map(|d| (lifted, Some([top[0] - 2.0 * d, top[1] - 2.0 * d])))
+                .filter(|(_, t)| t.is_some_and(|t| t[1] > 0.5 * top[1]))
+                .chain(std::iter::once((lifted, Some(top))))
+                .collect();
+            match refine_from(&guesses, size, cloud, &at_rim) {
+                Ok(l) if !sinks(&l) => {
+                    lifted_mm = Some(-sunk);
+                    l
+                }
+                _ => (r, top, top_source),
+            }
+        }
+        _ => (r, top, top_source),
+    };
     // (A start measured on the scan is already fitted: not improving it is no news.)
-    let note = if from_scan {
+    let note = if let Some(mm) = lifted_mm {
+        Some(format!(
+            "the pose first found sank {mm:.1} mm into the support beside the bin (a flange or the contents taken for the rim); it was lifted onto the bin's height above the support and refined there (fit score {:.3})",
+            r.fit.score
+        ))
+    } else if from_scan {
         Some(format!(
             "the network's segments {}; the pose was refined from the scan's own rim at the bin's height (fit score {:.3})",
             segments_gave,
@@ -891,8 +1096,16 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         reliable: is_reliable(Some(&r.fit))
             && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1])),
         note,
+        support_mm: None,
     })
 }
+
+/// The first plane search of a pose lifted out of the support reaches this far (mm) about its
+/// rim: less than a flange's depth below it.
+const LIFTED_BAND_MM: f64 = 4.0;
+/// With the top measured, a pose lifted out of the support is measured from its top and from
+/// guesses inset by these (mm, each side): a flange's width.
+const LIFTED_INSETS_MM: [f64; 2] = [15.0, 30.0];
 
 /// Rim candidates that fit best at most this many starts from the scan.
 const SCAN_STARTS: usize = 3;
@@ -1385,6 +1598,83 @@ mod tests {
         }
         let small = BinSize::new(200.0, Some([150.0, 100.0])).unwrap();
         assert!(scan_guesses(&cloud, &small).is_err());
+    }
+
+    /// The support beside a posed bin: the ground of `bin_and_box` (level, or sloping 3
+    /// degrees along x with the bin tilted alike and resting on it) is 0 mm from the bottom of
+    /// the right pose; a pose 12 mm lower (on a flange) or higher has its bottom that far from
+    /// it; a pose whose ring lies outside the scan, or with no ground within reach of its
+    /// bottom, has none.
+    #[test]
+    fn the_support_beside_a_pose_is_its_bottom() {
+        let down = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
+        let posed = |dz: f64| {
+            Pose::new(
+                nalgebra::Rotation3::from_matrix_unchecked(down),
+                nalgebra::Vector3::new(-250.0, 20.0, 1400.0 + dz),
+            )
+        };
+        let cloud = bin_and_box();
+        for (dz, want) in [(0.0, 0.0), (12.0, -12.0), (-12.0, 12.0)] {
+            let got = support_offset_mm(&cloud, &posed(dz), [400.0, 300.0], 200.0).unwrap();
+            assert!((got - want).abs() < 0.5, "{dz}: {got}");
+        }
+        // Tilted: the whole scene turned 3 degrees about the camera's y axis through the
+        // bin's centre; the pose turned alike is right (its corners rest on the ground; the
+        // lowest within the ground's 3 mm band), unturned it has corners 10 mm below.
+        let tilt =
+            nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::y_axis(), 3f64.to_radians());
+        let centre = nalgebra::Vector3::new(-250.0, 20.0, 1400.0);
+        let turned: Vec<[f32; 3]> = cloud
+            .points()
+            .iter()
+            .map(|p| {
+                let q = tilt
+                    * (nalgebra::Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
+                        - centre)
+                    + centre;
+                [q.x as f32, q.y as f32, q.z as f32]
+            })
+            .collect();
+        let tilted = StructuredCloud::new(cloud.width(), cloud.height(), turned).unwrap();
+        let right = Pose::new(
+            tilt * nalgebra::Rotation3::from_matrix_unchecked(down),
+            centre,
+        );
+        let got = support_offset_mm(&tilted, &right, [400.0, 300.0], 200.0).unwrap();
+        assert!(got.abs() < 0.5, "tilted, right: {got}");
+        let level = support_offset_mm(&tilted, &posed(0.0), [400.0, 300.0], 200.0).unwrap();
+        assert!(level < -8.0, "tilted, pose level: {level}");
+        // `supported` clears the flag of the pose 12 mm low (sunk into the ground), and keeps
+        // the right pose's.
+        let flagged = |dz: f64| {
+            let e = Estimate {
+                pose: posed(dz),
+                solver: SolverKind::Refined,
+                residual_mm: 1.0,
+                top_mm: Some([400.0, 300.0]),
+                top_source: TopSource::Given,
+                fit: None,
+                reliable: true,
+                note: None,
+                support_mm: None,
+            };
+            supported(&cloud, 200.0, e).reliable
+        };
+        assert!(flagged(0.0));
+        assert!(!flagged(12.0));
+        // (12 mm high floats above the ground: allowed.)
+        assert!(flagged(-12.0));
+        // A top as large as the grid: the ring lies outside the scan.
+        assert_eq!(
+            support_offset_mm(&cloud, &posed(0.0), [2200.0, 1600.0], 200.0),
+            None
+        );
+        // No ground within reach: the pose 100 mm too low.
+        assert_eq!(
+            support_offset_mm(&cloud, &posed(100.0), [400.0, 300.0], 200.0),
+            None
+        );
     }
 
     /// A start whose segments run longer along its y axis is turned a quarter, so the

@@ -51,6 +51,9 @@ pub struct Prediction {
     pub top_mm: Option<[f64; 2]>,
     /// Where `top_mm` came from: `given`, `scan` (measured, per axis), `segments`, `unknown`.
     pub top_source: TopSource,
+    /// Height of the posed bin's lowest bottom corner above the support the scan shows beside
+    /// it (mm; absent when none is seen): more than 5 mm below 0, the pose is not reliable.
+    pub support_mm: Option<f64>,
 }
 
 impl Prediction {
@@ -80,6 +83,7 @@ impl Prediction {
             bin_height_mm: size.height_mm,
             top_mm: e.top_mm,
             top_source: e.top_source,
+            support_mm: e.support_mm,
         }
     }
 }

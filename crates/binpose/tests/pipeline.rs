@@ -639,3 +639,74 @@ fn flip_views_run_and_bad_counts_are_refused() {
         "{err}"
     );
 }
+
+/// Flanged bins (every bin, the flange 20-30 mm wide and 6 mm or more below the rim) whose
+/// segments outline the flange (each corner out by its width and down by its drop, as a
+/// detector that took the flange's edge for the rim's gives), with the height alone: the pose
+/// rests on the support beside the bin, not in it, and is the bin's (the flange, wider than
+/// the rim's top face, holds more points than it; a pose on the flange sinks into the support
+/// by the flange's drop).
+#[test]
+fn height_only_poses_rest_on_the_support_not_in_it() {
+    use bin_synth::generator::{render_view, sample_scene};
+    let mut cfg = bin_synth::SynthConfig::for_size(516, 386);
+    cfg.construction = bin_synth::bin_model::Construction {
+        flange_probability: 1.0,
+        flange_width_mm: (20.0, 30.0),
+        ..Default::default()
+    };
+    let grid = bin_synth::render::PixelGrid::full(&cfg.intrinsics);
+    let (mut tried, mut lifted) = (0usize, 0usize);
+    for i in 0..200u64 {
+        let scene = sample_scene(&cfg, 41_000 + i, 11, None);
+        let Some(f) = scene.bin.flange.filter(|f| f.drop_mm >= 6.0) else {
+            continue;
+        };
+        let Some(s) = render_view(&scene, &cfg, &grid, 53 + i, true).unwrap() else {
+            continue;
+        };
+        let m = &s.truth.transform_bin_to_camera;
+        let truth = binpose_geom::Pose::from_matrix4_row_major(m).unwrap();
+        let (to_bin, to_cam) = (truth.isometry().inverse(), truth.isometry());
+        let mut dets = noisy_detections(&s.truth.segments_camera_mm, 3.0, i as usize);
+        for seg in &mut dets.segments_mm {
+            for e in [0, 3] {
+                let p = to_bin * nalgebra::Point3::new(seg[e], seg[e + 1], seg[e + 2]);
+                let q = to_cam
+                    * nalgebra::Point3::new(
+                        p.x + p.x.signum() * f.width_mm,
+                        p.y + p.y.signum() * f.width_mm,
+                        p.z - f.drop_mm,
+                    );
+                seg[e..e + 3].copy_from_slice(&[q.x, q.y, q.z]);
+            }
+        }
+        let size = BinSize {
+            height_mm: s.truth.bin_dims_mm[2],
+            top_mm: None,
+        };
+        let e = solve(&dets, &size, SolverKind::Refined, &s.cloud)
+            .unwrap_or_else(|e| panic!("scene {i}: {e:#}"));
+        let (te, re) = errors_of(&s, &e.pose);
+        assert!(
+            te < 0.5 && re < 0.5,
+            "scene {i} (flange {f:?}): {te:.2} cm {re:.2} deg, top {:?} of {:?}, support {:?}",
+            e.top_mm,
+            s.truth.bin_dims_mm,
+            e.support_mm
+        );
+        assert!(
+            e.support_mm.is_some_and(|h| h > -3.0),
+            "scene {i}: support {:?}",
+            e.support_mm
+        );
+        lifted += usize::from(e.note.as_deref().is_some_and(|n| n.contains("lifted")));
+        tried += 1;
+        if tried == 4 {
+            break;
+        }
+    }
+    assert_eq!(tried, 4);
+    // (Some start near the rim from the segments' outline may find the rim at once.)
+    assert!(lifted >= 1, "no pose was lifted out of the support");
+}

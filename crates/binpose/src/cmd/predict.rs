@@ -352,6 +352,16 @@ fn print_prediction(p: &Prediction) -> Result<()> {
         )?,
         None => out!("fit: not scored (no top size): NOT reliable")?,
     }
+    if let Some(s) = p.support_mm {
+        out!(
+            "posed bottom {s:+.1} mm above the support beside the bin{}",
+            if s < -binpose::pipeline::RELIABLE_MAX_SINK_MM {
+                " (sunk into it: the top found lies below the bin's rim)"
+            } else {
+                ""
+            }
+        )?;
+    }
     if let Some(note) = &p.note {
         out!("note: {note}")?;
     }
