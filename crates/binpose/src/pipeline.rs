@@ -705,7 +705,7 @@ pub fn solve(
                 Some(t) => (Some(t), TopSource::Given),
                 None => (None, TopSource::Unknown),
             };
-            Ok(scored(
+            scored(
                 cloud,
                 size.height_mm,
                 Estimate {
@@ -719,7 +719,7 @@ pub fn solve(
                     note: None,
                     support_mm: None,
                 },
-            ))
+            )
         }
         SolverKind::Robust => {
             let fit = robust_fit(dets, size)?;
@@ -728,7 +728,7 @@ pub fn solve(
             } else {
                 TopSource::Segments
             };
-            Ok(scored(
+            scored(
                 cloud,
                 size.height_mm,
                 Estimate {
@@ -742,10 +742,11 @@ pub fn solve(
                     note: None,
                     support_mm: None,
                 },
-            ))
+            )
         }
-        SolverKind::Refined => refine(dets, size, cloud),
-    }?;
+        // (The refined solver measures the support itself.)
+        SolverKind::Refined => return refine(dets, size, cloud),
+    };
     Ok(supported(cloud, size.height_mm, e))
 }
 
@@ -1001,10 +1002,6 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         Err(_) if guessed.is_empty() => "gave no starting pose",
         Err(_) => "gave no fit to the scan",
     };
-    let sinks = |r: &(binpose_geom::refine::Refinement, [f64; 2], TopSource)| {
-        support_offset_mm(cloud, &r.0.pose, r.1, size.height_mm)
-            .is_some_and(|s| s < -RELIABLE_MAX_SINK_MM)
-    };
     let weak = from_segments
         .as_ref()
         .map_or(true, |r| cfg.is_weak(&r.0.fit));
@@ -1035,8 +1032,10 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     // ring holds more points than the rim's thin top face). Lifted onto the support's height
     // plus the bin's and refined there with a plane search that reaches no lower, the rim is
     // found; the lifted result wins when it no longer sinks.
+    let sunk_below = |s: Option<f64>| s.is_some_and(|s| s < -RELIABLE_MAX_SINK_MM);
+    let support = support_offset_mm(cloud, &r.pose, top, size.height_mm);
     let mut lifted_mm = None;
-    let (r, top, top_source) = match support_offset_mm(cloud, &r.pose, top, size.height_mm) {
+    let (r, top, top_source, support) = match support {
         Some(sunk) if sunk < -RELIABLE_MAX_SINK_MM => {
             let up = r.pose.axes().2;
             let lifted = Pose::new(r.pose.rotation, r.pose.translation_mm - up * sunk);
@@ -1054,15 +1053,19 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                 .filter(|(_, t)| t.is_some_and(|t| t[1] > 0.5 * top[1]))
                 .chain(std::iter::once((lifted, Some(top))))
                 .collect();
-            match refine_from(&guesses, size, cloud, &at_rim) {
-                Ok(l) if !sinks(&l) => {
+            let again = refine_from(&guesses, size, cloud, &at_rim).map(|l| {
+                let s = support_offset_mm(cloud, &l.0.pose, l.1, size.height_mm);
+                (l, s)
+            });
+            match again {
+                Ok((l, s)) if !sunk_below(s) => {
                     lifted_mm = Some(-sunk);
-                    l
+                    (l.0, l.1, l.2, s)
                 }
-                _ => (r, top, top_source),
+                _ => (r, top, top_source, support),
             }
         }
-        _ => (r, top, top_source),
+        _ => (r, top, top_source, support),
     };
     // (A start measured on the scan is already fitted: not improving it is no news.)
     let note = if let Some(mm) = lifted_mm {
@@ -1093,10 +1096,12 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         fit: Some(r.fit),
         // A top axis not measured on the scan (a side out of view) leaves the centre along it
         // to the segments' guess: never reliable.
+        // A pose sunk into the support sits below the rim: never reliable.
         reliable: is_reliable(Some(&r.fit))
-            && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1])),
+            && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1]))
+            && !sunk_below(support),
         note,
-        support_mm: None,
+        support_mm: support,
     })
 }
 
