@@ -1087,6 +1087,17 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             )
         })
     };
+    // Still sunk: the user may also have given a height too large.
+    let note = match support.filter(|&s| sunk_below(Some(s))) {
+        Some(s) => {
+            let why = format!(
+                "the posed bottom lies {:.1} mm below the support beside the bin: the top found is not the bin's rim, or the bin's height given is that much too large",
+                -s
+            );
+            Some(note.map_or(why.clone(), |n| format!("{n}; {why}")))
+        }
+        None => note,
+    };
     Ok(Estimate {
         pose: r.pose,
         solver: SolverKind::Refined,

@@ -710,3 +710,28 @@ fn height_only_poses_rest_on_the_support_not_in_it() {
     // (Some start near the rim from the segments' outline may find the rim at once.)
     assert!(lifted >= 1, "no pose was lifted out of the support");
 }
+
+/// A bin height given 25 mm too large: the refined pose finds the rim, but its bottom lies
+/// 25 mm below the floor beside the bin; lifting it finds no rim 25 mm above the real one, so
+/// the pose is flagged and its note names the height as a possible cause.
+#[test]
+fn a_height_too_large_sinks_the_pose_and_says_so() {
+    let scans = synth_scans(3, 3);
+    for (k, s) in scans.iter().enumerate() {
+        let [l, w, h] = s.truth.bin_dims_mm;
+        let size = BinSize {
+            height_mm: h + 25.0,
+            top_mm: Some([l.max(w), l.min(w)]),
+        };
+        let dets = noisy_detections(&s.truth.segments_camera_mm, 5.0, k);
+        let e = solve(&dets, &size, SolverKind::Refined, &s.cloud)
+            .unwrap_or_else(|e| panic!("scan {k}: {e:#}"));
+        let sunk = e
+            .support_mm
+            .unwrap_or_else(|| panic!("scan {k}: no support seen"));
+        assert!((sunk + 25.0).abs() < 5.0, "scan {k}: support {sunk:.1} mm");
+        assert!(!e.reliable, "scan {k}");
+        let note = e.note.as_deref().unwrap_or("");
+        assert!(note.contains("height given"), "scan {k}: note {note:?}");
+    }
+}
