@@ -43,7 +43,8 @@ pub struct Quality {
     pub coverage: Option<f64>,
     /// The top size the pose used (mm), when known.
     pub top_mm: Option<[f64; 2]>,
-    /// The support's height above the posed bottom face (mm), when the scan shows one.
+    /// The posed bottom's height above the support beside the bin (mm), when the scan shows
+    /// one (`Estimate::support_mm`).
     pub support_mm: Option<f64>,
 }
 

@@ -179,6 +179,13 @@ pub const RELIABLE_MIN_COVERAGE: f64 = 0.7;
 /// resting flat.) Tuned on the validation split and the stress sets' validation twins.
 pub const RELIABLE_MAX_SINK_MM: f64 = 5.0;
 
+/// Whether a pose whose lowest bottom corner stands `support_mm` above the support beside it
+/// ([`Estimate::support_mm`]) sinks into it beyond [`RELIABLE_MAX_SINK_MM`]; no support seen
+/// (`None`) is no evidence of sinking.
+pub fn sinks(support_mm: Option<f64>) -> bool {
+    support_mm.is_some_and(|s| s < -RELIABLE_MAX_SINK_MM)
+}
+
 /// Whether a fit passes the reliability thresholds.
 pub fn is_reliable(fit: Option<&FitQuality>) -> bool {
     fit.is_some_and(|f| f.score >= RELIABLE_MIN_SCORE && f.coverage >= RELIABLE_MIN_COVERAGE)
@@ -755,9 +762,7 @@ pub fn solve(
 fn supported(cloud: &StructuredCloud, height_mm: f64, mut e: Estimate) -> Estimate {
     if let Some(top) = e.top_mm {
         e.support_mm = support_offset_mm(cloud, &e.pose, top, height_mm);
-        if e.support_mm.is_some_and(|s| s < -RELIABLE_MAX_SINK_MM) {
-            e.reliable = false;
-        }
+        e.reliable &= !sinks(e.support_mm);
     }
     e
 }
@@ -1032,11 +1037,10 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     // ring holds more points than the rim's thin top face). Lifted onto the support's height
     // plus the bin's and refined there with a plane search that reaches no lower, the rim is
     // found; the lifted result wins when it no longer sinks.
-    let sunk_below = |s: Option<f64>| s.is_some_and(|s| s < -RELIABLE_MAX_SINK_MM);
     let support = support_offset_mm(cloud, &r.pose, top, size.height_mm);
     let mut lifted_mm = None;
     let (r, top, top_source, support) = match support {
-        Some(sunk) if sunk < -RELIABLE_MAX_SINK_MM => {
+        Some(sunk) if sinks(support) => {
             let up = r.pose.axes().2;
             let lifted = Pose::new(r.pose.rotation, r.pose.translation_mm - up * sunk);
             let at_rim = RefineConfig {
@@ -1058,7 +1062,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                 (l, s)
             });
             match again {
-                Ok((l, s)) if !sunk_below(s) => {
+                Ok((l, s)) if !sinks(s) => {
                     lifted_mm = Some(-sunk);
                     (l.0, l.1, l.2, s)
                 }
@@ -1088,15 +1092,18 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         })
     };
     // Still sunk: the user may also have given a height too large.
-    let note = match support.filter(|&s| sunk_below(Some(s))) {
-        Some(s) => {
+    let note = match support {
+        Some(s) if sinks(support) => {
             let why = format!(
                 "the posed bottom lies {:.1} mm below the support beside the bin: the top found is not the bin's rim, or the bin's height given is that much too large",
                 -s
             );
-            Some(note.map_or(why.clone(), |n| format!("{n}; {why}")))
+            Some(match note {
+                Some(n) => format!("{n}; {why}"),
+                None => why,
+            })
         }
-        None => note,
+        _ => note,
     };
     Ok(Estimate {
         pose: r.pose,
@@ -1106,11 +1113,11 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         top_source,
         fit: Some(r.fit),
         // A top axis not measured on the scan (a side out of view) leaves the centre along it
-        // to the segments' guess: never reliable.
-        // A pose sunk into the support sits below the rim: never reliable.
+        // to the segments' guess, and a pose sunk into the support sits below the rim: neither
+        // is reliable.
         reliable: is_reliable(Some(&r.fit))
             && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1]))
-            && !sunk_below(support),
+            && !sinks(support),
         note,
         support_mm: support,
     })

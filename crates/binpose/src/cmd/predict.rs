@@ -355,7 +355,7 @@ fn print_prediction(p: &Prediction) -> Result<()> {
     if let Some(s) = p.support_mm {
         out!(
             "posed bottom {s:+.1} mm above the support beside the bin{}",
-            if s < -binpose::pipeline::RELIABLE_MAX_SINK_MM {
+            if binpose::pipeline::sinks(Some(s)) {
                 " (sunk into it: the top found lies below the bin's rim)"
             } else {
                 ""
