@@ -34,7 +34,10 @@
 //! Clutter inside the bin below the rim and the floor fall outside the bands and are never used;
 //! walls only count in [`FitQuality::wall_inliers`] (a diagnostic).
 
+use std::borrow::Cow;
+
 use nalgebra::{Matrix3, Rotation3, Vector3};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::{BinDimensions, GeomError, Pose};
@@ -235,7 +238,25 @@ impl ToBin {
     }
 
     pub(crate) fn apply(&self, p: &[f32; 3]) -> Vector3<f64> {
-        self.rt * (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - self.t)
+        let d = self.offset(p);
+        Vector3::new(self.row(0, &d), self.row(1, &d), self.row(2, &d))
+    }
+
+    /// The bin-frame height of `p`: `apply(p).z`, to the bit, without the in-plane rows.
+    pub(crate) fn z(&self, p: &[f32; 3]) -> f64 {
+        self.row(2, &self.offset(p))
+    }
+
+    fn offset(&self, p: &[f32; 3]) -> [f64; 3] {
+        [
+            f64::from(p[0]) - self.t.x,
+            f64::from(p[1]) - self.t.y,
+            f64::from(p[2]) - self.t.z,
+        ]
+    }
+
+    fn row(&self, i: usize, d: &[f64; 3]) -> f64 {
+        self.rt[(i, 0)] * d[0] + self.rt[(i, 1)] * d[1] + self.rt[(i, 2)] * d[2]
     }
 }
 
@@ -243,9 +264,14 @@ pub(crate) fn is_valid(p: &[f32; 3]) -> bool {
     p.iter().all(|v| v.is_finite()) && !(p[0] == 0.0 && p[1] == 0.0 && p[2] == 0.0)
 }
 
-/// Every `stride`-th valid point, at most `max` (a stride chosen from the valid count).
-pub(crate) fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
+/// Every `stride`-th valid point, at most `max` (a stride chosen from the valid count); the
+/// points themselves, not a copy, when they are all valid and at most `max` (a set this
+/// function made, passed in again).
+pub(crate) fn subsample(points: &[[f32; 3]], max: usize) -> Cow<'_, [[f32; 3]]> {
     let max = max.max(1);
+    if points.len() <= max && points.iter().all(is_valid) {
+        return Cow::Borrowed(points);
+    }
     // Stride from the total count (cheap); a second, exact pass only when missing points make
     // the first one keep too few.
     let stride = points.len().div_ceil(max).max(1);
@@ -256,16 +282,26 @@ pub(crate) fn subsample(points: &[[f32; 3]], max: usize) -> Vec<[f32; 3]> {
         .copied()
         .collect();
     if stride == 1 || first.len() * 2 >= max {
-        return first;
+        return Cow::Owned(first);
     }
     let valid = points.iter().filter(|p| is_valid(p)).count();
     let stride = valid.div_ceil(max).max(1);
-    points
-        .iter()
-        .filter(|p| is_valid(p))
-        .step_by(stride)
-        .copied()
-        .collect()
+    Cow::Owned(
+        points
+            .iter()
+            .filter(|p| is_valid(p))
+            .step_by(stride)
+            .copied()
+            .collect(),
+    )
+}
+
+/// The points [`refine_pose`] fits with `cfg` (at most [`RefineConfig::fine_max_points`], a
+/// stride over the valid points of `points`). A caller that refines one scan many times can
+/// pass these instead of the scan: the result is the same, and each call skips the pass over
+/// the whole scan.
+pub fn fit_points(points: &[[f32; 3]], cfg: &RefineConfig) -> Vec<[f32; 3]> {
+    subsample(points, cfg.fine_max_points).into_owned()
 }
 
 /// Small deterministic generator for RANSAC (splitmix64); the state is the seed. Shared with
@@ -891,11 +927,12 @@ fn band_points(
     points
         .iter()
         .filter_map(|p| {
-            let b = to_bin.apply(p);
-            let dz = b.z - geo.top_z;
+            // The height first: most of a scan (the floor, the bin's inside) is out of the band.
+            let dz = to_bin.z(p) - geo.top_z;
             if dz < -below || dz > above {
                 return None;
             }
+            let b = to_bin.apply(p);
             let out = geo.outside(&b);
             (out <= band && out >= -(band + ring_inner)).then_some(b)
         })
@@ -1343,27 +1380,38 @@ pub fn refine_pose(
     };
     // Fine steps and the fine score of a coarse result; kept unless it went too far (a
     // refinement, not a search: a result far from the start is another object).
+    // The hypotheses are independent: each is refined on the rayon pool, and the results are
+    // taken in hypothesis order, so the outcome does not depend on the thread count.
+    // Fine steps and the fine score of a coarse result; `None` when it went too far (a
+    // refinement, not a search: a result far from the start is another object).
+    let fine_fit = |coarse_pose: &Pose| -> Result<Option<(Pose, FitQuality)>, GeomError> {
+        let pose = run_fine(&fine, coarse_pose, &geo, cfg)?;
+        Ok((!far_off(&pose)).then(|| (pose, score_geo(&fine, &pose, &geo, cfg))))
+    };
     let max_coverage = std::cell::Cell::new(0.0f64);
-    let mut finish = |k: usize,
-                      coarse_pose: &Pose,
+    let mut record = |k: usize,
+                      outcome: Result<Option<(Pose, FitQuality)>, GeomError>,
                       best: &mut Option<(usize, Pose, FitQuality)>| {
-        match run_fine(&fine, coarse_pose, &geo, cfg) {
-            Ok(pose) if !far_off(&pose) => {
-                let fit = score_geo(&fine, &pose, &geo, cfg);
+        match outcome {
+            Ok(Some((pose, fit))) => {
                 max_coverage.set(max_coverage.get().max(fit.coverage));
                 results.push((k, pose, fit));
                 if best.as_ref().is_none_or(|b| fit.score > b.2.score) {
                     *best = Some((k, pose, fit));
                 }
             }
-            Ok(_) => {}
+            Ok(None) => {}
             Err(e) => last_err = Some(e),
         }
     };
     let mut coarse_err = None;
-    for (k, h) in hypotheses.iter().enumerate() {
-        match run_coarse(&coarse, h, &geo, cfg) {
-            Ok(p) => finish(k, &p, &mut best),
+    let runs: Vec<_> = hypotheses
+        .par_iter()
+        .map(|h| run_coarse(&coarse, h, &geo, cfg).map(|p| fine_fit(&p)))
+        .collect();
+    for (k, run) in runs.into_iter().enumerate() {
+        match run {
+            Ok(outcome) => record(k, outcome, &mut best),
             Err(e) => coarse_err = Some(e),
         }
     }
@@ -1388,20 +1436,32 @@ pub fn refine_pose(
             (true, Some(b)) => b.1,
             _ => *initial,
         };
+        let runs: Vec<_> = offset_hypotheses(&centre, cfg, far)
+            .par_iter()
+            .map(|h| {
+                run_coarse(&coarse, h, &geo, cfg)
+                    .map(|p| (!far_off(&p)).then(|| (p, score_geo(&fine, &p, &geo, cfg).score)))
+            })
+            .collect();
         let mut ranked: Vec<(usize, Pose, f64)> = Vec::new();
-        for h in &offset_hypotheses(&centre, cfg, far) {
-            match run_coarse(&coarse, h, &geo, cfg) {
-                Ok(p) if !far_off(&p) => {
-                    ranked.push((next, p, score_geo(&fine, &p, &geo, cfg).score));
-                }
-                Ok(_) => {}
+        for run in runs {
+            match run {
+                Ok(Some((p, score))) => ranked.push((next, p, score)),
+                Ok(None) => {}
                 Err(e) => coarse_err = Some(e),
             }
             next += 1;
         }
         ranked.sort_by(|a, b| b.2.total_cmp(&a.2));
-        for (k, p, _) in ranked.iter().take(OFFSETS_FINISHED) {
-            finish(*k, p, &mut best);
+        let finished: Vec<_> = ranked
+            .iter()
+            .take(OFFSETS_FINISHED)
+            .collect::<Vec<_>>()
+            .par_iter()
+            .map(|(k, p, _)| (*k, fine_fit(p)))
+            .collect();
+        for (k, outcome) in finished {
+            record(k, outcome, &mut best);
         }
     }
     if last_err.is_none() {

@@ -453,7 +453,10 @@ pub fn refine_pose_free_size_with(
     // round at full resolution cost about 0.1 s of a 2064 x 1544 scan's height-only
     // prediction.)
     let coarse = subsample(points, cfg.max_points);
-    let start = refine_pose(points, initial, guess, &quick)?;
+    // The full-resolution refinements' points, taken once (each refinement of the whole scan
+    // would take them again).
+    let fine = subsample(points, cfg.fine_max_points);
+    let start = refine_pose(&fine, initial, guess, &quick)?;
     let unrefined = Refinement {
         pose: *initial,
         start_pose: *initial,
@@ -489,7 +492,7 @@ pub fn refine_pose_free_size_with(
             guess.width_mm * SHRUNK_GUESS,
             guess.height_mm,
         )?;
-        let shrunk = refine_pose(points, initial, &small, &quick)
+        let shrunk = refine_pose(&fine, initial, &small, &quick)
             .and_then(|st| measure_rounds(&pts, &coarse, st, &small, &quick));
         if let Ok(t) = shrunk {
             if t.2 == [true, true] && replaces(&t, &best, false) {
@@ -498,7 +501,7 @@ pub fn refine_pose_free_size_with(
         }
     }
     let (r, bin, measured) = best;
-    let r = refine_pose(points, &r.pose, &bin, &quick)?;
+    let r = refine_pose(&fine, &r.pose, &bin, &quick)?;
     Ok(FreeSizeRefinement {
         refinement: r,
         top: TopSizeEstimate {

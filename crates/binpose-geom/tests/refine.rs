@@ -162,6 +162,42 @@ fn clutter_and_floor_do_not_pull_the_fit() {
     assert!(et < 1.5 && er < 0.2, "{et} mm {er} deg");
 }
 
+/// The points `fit_points` takes give the refinement of the whole scan, to the bit (a subsampled
+/// scan with missing points, a near-square bin, every round of the weak fit's offsets); and the hypotheses refined on one thread or on four give the same result.
+#[test]
+fn fit_points_and_thread_counts_do_not_change_the_refinement() {
+    use binpose_geom::refine::fit_points;
+    let sq = BinDimensions::new(420.0, 380.0, 200.0).unwrap();
+    let gt = truth();
+    let mut pts = scene(&sq, &gt, 3.0, true, 5);
+    for p in pts.iter_mut().step_by(7) {
+        *p = [0.0; 3];
+    }
+    // (A score no fit reaches: every fit is weak, so every round of offsets runs.)
+    let cfg = RefineConfig {
+        fine_max_points: pts.len() / 5,
+        min_score: 0.99,
+        ..RefineConfig::default()
+    };
+    let start = Pose::new(
+        gt.rotation,
+        gt.translation_mm + Vector3::new(70.0, -40.0, 10.0),
+    );
+    let on = |threads: usize, points: &[[f32; 3]]| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| refine_pose(points, &start, &sq, &cfg).unwrap())
+    };
+    let whole = on(1, &pts);
+    assert!(cfg.is_weak(&whole.fit), "{whole:?}");
+    let fit = fit_points(&pts, &cfg);
+    assert!(fit.len() <= cfg.fine_max_points && fit.len() > cfg.fine_max_points / 2);
+    assert_eq!(on(1, &fit), whole);
+    assert_eq!(on(4, &pts), whole);
+}
+
 #[test]
 fn near_square_bin_recovers_from_a_quarter_turn() {
     let sq = BinDimensions::new(420.0, 380.0, 200.0).unwrap();

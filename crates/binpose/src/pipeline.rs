@@ -7,7 +7,7 @@ use bin_cloud::augment::crop_resize;
 use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
 use binpose_classic::{rim_rectangles, ClassicConfig};
-use binpose_geom::refine::{refine_pose, score_pose, FitQuality, RefineConfig};
+use binpose_geom::refine::{fit_points, refine_pose, score_pose, FitQuality, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
 use binpose_geom::topsize::{refine_pose_free_size_with, top_guess_from_segments, FreeSizeOptions};
 use binpose_geom::BinDimensions;
@@ -1288,9 +1288,10 @@ fn refine_from(
 }
 
 /// The top measured on the scan from each of `from` (a start and its guessed bin, length on
-/// the start's x), then the pose refined with the best measured top (from the measured pose
-/// and its quarter turn when both axes were measured, else from it and `starts` as they are):
-/// the refinement, the top and its source. With the user's `given` top, an axis the scan
+/// the start's x), then, unless both axes were measured and the fit is strong, the pose
+/// refined with the best measured top (from the measured pose and its quarter turn when both
+/// axes were measured, else from it and `starts` as they are): the refinement, the top and
+/// its source. With the user's `given` top, an axis the scan
 /// did not measure (a side out of view) keeps the given size: a one-sided measurement places
 /// only one side, and the other keeps its start's place, which is the start's error.
 fn refine_measured(
@@ -1301,6 +1302,15 @@ fn refine_measured(
     cfg: &RefineConfig,
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
     let free = refine_free_size(cloud, from, cfg)?;
+    // Both axes measured and a strong fit: the free-size fit ended with the refinement of this
+    // top at full resolution, and that is the result. (Refining it again changes nothing, and
+    // its quarter turn lays the measured length where the scan measured the width: it can
+    // only outscore the measured orientation by noise, on a square bin.)
+    if free.top.measured == [true, true] && !cfg.is_weak(&free.refinement.fit) {
+        let top = [free.bin.length_mm, free.bin.width_mm];
+        let measured = free.top.measured;
+        return Ok((free.refinement, top, TopSource::Scan { measured }));
+    }
     let mut measured = free.top.measured;
     let mut pose = free.refinement.pose;
     let bin = match given {
@@ -1333,7 +1343,8 @@ fn refine_measured(
         }
         _ => free.bin,
     };
-    // With both axes measured, the measured pose and its quarter turn: the starts were each
+    // With both axes measured (a weak fit), the measured pose and its quarter turn, with the
+    // search of weak fits: the starts were each
     // measured and refined already; refining them again with the measured top changed the
     // validation split's means by less than 0.005 cm / 0.005 deg (height only, nominal
     // sizes; one or two scans moved 0.5-0.6 mm) while it took about 0.03 s of a 2064 x 1544
@@ -1458,9 +1469,11 @@ fn refine_known_size_with(
     let is_weak = |r: &binpose_geom::refine::Refinement| cfg.is_weak(&r.fit);
     // The starts are independent: pass 1 refines them on the rayon pool (results in start
     // order, so the outcome does not depend on the thread count).
+    // (The points every refinement of the scan fits, taken once for all of them.)
+    let fit = fit_points(cloud.points(), cfg);
     let quick_runs: Vec<_> = starts
         .par_iter()
-        .map(|start| refine_pose(cloud.points(), start, bin, &quick))
+        .map(|start| refine_pose(&fit, start, bin, &quick))
         .collect();
     let mut results: Vec<Option<binpose_geom::refine::Refinement>> = Vec::new();
     let mut last_err = None;
@@ -1476,7 +1489,7 @@ fn refine_known_size_with(
     let mut best = pick_refinement(&results);
     if best.as_ref().is_none_or(is_weak) {
         for (k, start) in starts.iter().enumerate() {
-            match refine_pose(cloud.points(), start, bin, cfg) {
+            match refine_pose(&fit, start, bin, cfg) {
                 Ok(r) => {
                     let better = results[k]
                         .as_ref()
