@@ -292,4 +292,77 @@ mod tests {
         assert_eq!(seeds.len(), n);
         assert_eq!(n, 2 * sets.len());
     }
+
+    /// View 5 of scene 2 of the flange set's 15-scene validation twin: a bin 350 x 260 mm
+    /// seen 28 degrees off its axis, its flange about 20 mm wide and 10 mm below the rim, and
+    /// the shipped network's four segments on that view. With the height alone, the first fit
+    /// settles on the flange's outline (388 x 285 mm) with its plane tilted between flange and
+    /// rim: it fits weakly (score about 0.5) and sinks 4.5 mm into the support, less than the
+    /// sink that flags a pose. Lifted onto the bin's height above the support and refined
+    /// there, the rim is found.
+    #[test]
+    fn a_weak_fit_sunk_onto_a_flange_is_lifted_onto_the_rim() {
+        use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
+        let mut config = SynthConfig::for_size(516, 386);
+        Stress::Flange.apply(&mut config);
+        let spec = DatasetSpec {
+            root: std::path::PathBuf::new(),
+            train_scenes: 0,
+            val_scenes: 15,
+            test_scenes: 0,
+            views_per_scene: 20,
+            seed: Stress::Flange.val_seed(),
+            test_seed: Some(Stress::Flange.seed()),
+            config,
+            previews: false,
+            exr_compression: ExrCompression::Zip16,
+        };
+        let planned = bin_synth::dataset::plan_scenes(&spec);
+        let scene = &planned[2];
+        assert_eq!(scene.dir, "synth_val_0002");
+        let sample = bin_synth::dataset::render_planned(&spec, scene, 5)
+            .unwrap()
+            .expect("the view renders");
+        let segments_mm = vec![
+            [203.879, -74.930, 1427.185, 62.687, 141.437, 1498.661],
+            [208.812, -76.783, 1433.237, -82.982, -226.270, 1278.970],
+            [-78.313, -231.339, 1280.307, -230.459, -9.679, 1352.749],
+            [64.998, 140.669, 1497.653, -226.230, -9.767, 1344.636],
+        ];
+        let dets = Detections {
+            segments_mm,
+            scores: vec![1.0; 4],
+        };
+        let [_, _, h] = sample.truth.bin_dims_mm;
+        let size = BinSize::new(h, None).unwrap();
+        let e = solve(&dets, &size, SolverKind::Refined, &sample.cloud).unwrap();
+        let truth =
+            binpose_geom::Pose::from_matrix4_row_major(&sample.truth.transform_bin_to_camera)
+                .unwrap();
+        let err = pose_metrics::pose_errors(
+            truth.rotation.matrix(),
+            &truth.translation_mm,
+            e.pose.rotation.matrix(),
+            &e.pose.translation_mm,
+        )
+        .unwrap();
+        let top = e.top_mm.unwrap();
+        assert!(
+            err.e_te_cm < 0.3 && err.e_re_deg < 0.3,
+            "{:.2} cm {:.2} deg, top {top:?}, support {:?}",
+            err.e_te_cm,
+            err.e_re_deg,
+            e.support_mm
+        );
+        assert!(
+            (top[0] - 350.1).abs() < 3.0 && (top[1] - 259.7).abs() < 3.0,
+            "top {top:?}"
+        );
+        assert!(e.reliable, "{:?}", e.fit);
+        assert!(
+            e.note.as_deref().is_some_and(|n| n.contains("lifted")),
+            "{:?}",
+            e.note
+        );
+    }
 }

@@ -1036,11 +1036,15 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     // Still sunk into the support: its top is a level below the rim (a flange as wide as the
     // ring holds more points than the rim's thin top face). Lifted onto the support's height
     // plus the bin's and refined there with a plane search that reaches no lower, the rim is
-    // found; the lifted result wins when it no longer sinks.
+    // found; the lifted result wins when it no longer sinks. (A weak fit sunk by less, see
+    // [`LIFT_WEAK_SINK_MM`], only when the lifted one also scores higher.)
     let support = support_offset_mm(cloud, &r.pose, top, size.height_mm);
     let mut lifted_mm = None;
     let (r, top, top_source, support) = match support {
-        Some(sunk) if sinks(support) => {
+        Some(sunk)
+            if sinks(support) || (sunk < -LIFT_WEAK_SINK_MM && !is_reliable(Some(&r.fit))) =>
+        {
+            let was_sunk = sinks(support);
             let up = r.pose.axes().2;
             let lifted = Pose::new(r.pose.rotation, r.pose.translation_mm - up * sunk);
             let at_rim = RefineConfig {
@@ -1062,7 +1066,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                 (l, s)
             });
             match again {
-                Ok((l, s)) if !sinks(s) => {
+                Ok((l, s)) if !sinks(s) && (was_sunk || l.0.fit.score > r.fit.score) => {
                     lifted_mm = Some(-sunk);
                     (l.0, l.1, l.2, s)
                 }
@@ -1122,6 +1126,12 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         support_mm: support,
     })
 }
+
+/// A pose that fits unreliably and sinks more than this (mm, a sensor's noise at the support;
+/// less than [`RELIABLE_MAX_SINK_MM`]) below the support is lifted too, and the lifted result
+/// wins when it scores higher and does not sink: a plane tilted between the rim and a flange
+/// a centimetre below it sinks only part of that.
+const LIFT_WEAK_SINK_MM: f64 = 2.0;
 
 /// The first plane search of a pose lifted out of the support reaches this far (mm) about its
 /// rim: less than a flange's depth below it.
