@@ -297,11 +297,11 @@ mod tests {
     /// seen 28 degrees off its axis, its flange about 20 mm wide and 10 mm below the rim, and
     /// the shipped network's four segments on that view. With the height alone, the first fit
     /// settles on the flange's outline (388 x 285 mm) with its plane tilted between flange and
-    /// rim: it fits weakly (score about 0.5) and sinks 4.5 mm into the support, less than the
-    /// sink that flags a pose. Lifted onto the bin's height above the support and refined
-    /// there, the rim is found.
+    /// rim: it fits unreliably (score about 0.5, not weak enough for the retries) and sinks
+    /// 4.5 mm into the support, less than the sink that flags a pose. Lifted onto the bin's
+    /// height above the support and refined there, the rim is found.
     #[test]
-    fn a_weak_fit_sunk_onto_a_flange_is_lifted_onto_the_rim() {
+    fn an_unreliable_fit_sunk_onto_a_flange_is_lifted_onto_the_rim() {
         use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
         let mut config = SynthConfig::for_size(516, 386);
         Stress::Flange.apply(&mut config);

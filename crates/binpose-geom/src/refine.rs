@@ -1378,8 +1378,6 @@ pub fn refine_pose(
         (pose.translation_mm - initial.translation_mm).norm() > cfg.max_shift_mm
             || pose.axes().2.dot(&z0) < cos_tilt
     };
-    // Fine steps and the fine score of a coarse result; kept unless it went too far (a
-    // refinement, not a search: a result far from the start is another object).
     // The hypotheses are independent: each is refined on the rayon pool, and the results are
     // taken in hypothesis order, so the outcome does not depend on the thread count.
     // Fine steps and the fine score of a coarse result; `None` when it went too far (a
@@ -1454,10 +1452,8 @@ pub fn refine_pose(
         }
         ranked.sort_by(|a, b| b.2.total_cmp(&a.2));
         let finished: Vec<_> = ranked
-            .iter()
-            .take(OFFSETS_FINISHED)
-            .collect::<Vec<_>>()
             .par_iter()
+            .take(OFFSETS_FINISHED)
             .map(|(k, p, _)| (*k, fine_fit(p)))
             .collect();
         for (k, outcome) in finished {

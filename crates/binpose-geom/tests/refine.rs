@@ -162,8 +162,9 @@ fn clutter_and_floor_do_not_pull_the_fit() {
     assert!(et < 1.5 && er < 0.2, "{et} mm {er} deg");
 }
 
-/// The points `fit_points` takes give the refinement of the whole scan, to the bit (a subsampled
-/// scan with missing points, a near-square bin, every round of the weak fit's offsets); and the hypotheses refined on one thread or on four give the same result.
+/// The points `fit_points` takes give the refinement of the whole scan, to the bit (a
+/// subsampled scan with missing points, a near-square bin, every round of the weak fit's
+/// offsets); and the hypotheses refined on one thread or on four give the same result.
 #[test]
 fn fit_points_and_thread_counts_do_not_change_the_refinement() {
     use binpose_geom::refine::fit_points;

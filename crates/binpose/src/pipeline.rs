@@ -1036,13 +1036,14 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     // Still sunk into the support: its top is a level below the rim (a flange as wide as the
     // ring holds more points than the rim's thin top face). Lifted onto the support's height
     // plus the bin's and refined there with a plane search that reaches no lower, the rim is
-    // found; the lifted result wins when it no longer sinks. (A weak fit sunk by less, see
-    // [`LIFT_WEAK_SINK_MM`], only when the lifted one also scores higher.)
+    // found; the lifted result wins when it no longer sinks. (An unreliable fit sunk 2-5 mm,
+    // see [`LIFT_UNRELIABLE_SINK_MM`], only when the lifted one also scores higher.)
     let support = support_offset_mm(cloud, &r.pose, top, size.height_mm);
     let mut lifted_mm = None;
     let (r, top, top_source, support) = match support {
         Some(sunk)
-            if sinks(support) || (sunk < -LIFT_WEAK_SINK_MM && !is_reliable(Some(&r.fit))) =>
+            if sinks(support)
+                || (sunk < -LIFT_UNRELIABLE_SINK_MM && !is_reliable(Some(&r.fit))) =>
         {
             let was_sunk = sinks(support);
             let up = r.pose.axes().2;
@@ -1067,7 +1068,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             });
             match again {
                 Ok((l, s)) if !sinks(s) && (was_sunk || l.0.fit.score > r.fit.score) => {
-                    lifted_mm = Some(-sunk);
+                    lifted_mm = Some((-sunk, (!was_sunk).then_some(r.fit.score)));
                     (l.0, l.1, l.2, s)
                 }
                 _ => (r, top, top_source, support),
@@ -1076,9 +1077,13 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         _ => (r, top, top_source, support),
     };
     // (A start measured on the scan is already fitted: not improving it is no news.)
-    let note = if let Some(mm) = lifted_mm {
+    let note = if let Some((mm, unreliable)) = lifted_mm {
+        let first = match unreliable {
+            Some(score) => format!(" and fit unreliably (fit score {score:.3})"),
+            None => String::new(),
+        };
         Some(format!(
-            "the pose first found sank {mm:.1} mm into the support beside the bin (a flange or the contents taken for the rim); it was lifted onto the bin's height above the support and refined there (fit score {:.3})",
+            "the pose first found sank {mm:.1} mm into the support beside the bin{first} (a flange or the contents taken for the rim); it was lifted onto the bin's height above the support and refined there (fit score {:.3})",
             r.fit.score
         ))
     } else if from_scan {
@@ -1131,7 +1136,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
 /// less than [`RELIABLE_MAX_SINK_MM`]) below the support is lifted too, and the lifted result
 /// wins when it scores higher and does not sink: a plane tilted between the rim and a flange
 /// a centimetre below it sinks only part of that.
-const LIFT_WEAK_SINK_MM: f64 = 2.0;
+const LIFT_UNRELIABLE_SINK_MM: f64 = 2.0;
 
 /// The first plane search of a pose lifted out of the support reaches this far (mm) about its
 /// rim: less than a flange's depth below it.
@@ -1301,9 +1306,9 @@ fn refine_from(
 /// the start's x), then, unless both axes were measured and the fit is strong, the pose
 /// refined with the best measured top (from the measured pose and its quarter turn when both
 /// axes were measured, else from it and `starts` as they are): the refinement, the top and
-/// its source. With the user's `given` top, an axis the scan
-/// did not measure (a side out of view) keeps the given size: a one-sided measurement places
-/// only one side, and the other keeps its start's place, which is the start's error.
+/// its source. With the user's `given` top, an axis the scan did not measure (a side out of
+/// view) keeps the given size: a one-sided measurement places only one side, and the other
+/// keeps its start's place, which is the start's error.
 fn refine_measured(
     cloud: &StructuredCloud,
     from: &[(Pose, BinDimensions)],
@@ -1313,9 +1318,9 @@ fn refine_measured(
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
     let free = refine_free_size(cloud, from, cfg)?;
     // Both axes measured and a strong fit: the free-size fit ended with the refinement of this
-    // top at full resolution, and that is the result. (Refining it again changes nothing, and
-    // its quarter turn lays the measured length where the scan measured the width: it can
-    // only outscore the measured orientation by noise, on a square bin.)
+    // top at full resolution, and that is the result. (Refining it again moves it by fractions
+    // of a millimetre, and its quarter turn lays the measured length where the scan measured
+    // the width: it can only outscore the measured orientation by noise, on a square bin.)
     if free.top.measured == [true, true] && !cfg.is_weak(&free.refinement.fit) {
         let top = [free.bin.length_mm, free.bin.width_mm];
         let measured = free.top.measured;
@@ -1354,14 +1359,13 @@ fn refine_measured(
         _ => free.bin,
     };
     // With both axes measured (a weak fit), the measured pose and its quarter turn, with the
-    // search of weak fits: the starts were each
-    // measured and refined already; refining them again with the measured top changed the
-    // validation split's means by less than 0.005 cm / 0.005 deg (height only, nominal
-    // sizes; one or two scans moved 0.5-0.6 mm) while it took about 0.03 s of a 2064 x 1544
-    // scan's height-only prediction. With one axis kept at the segments' guess (a side out of
-    // view), the top is too long or short along it, and a quarter-turned start can outscore
-    // the measured orientation (on validation scans whose frame cut a side): the measured one
-    // and the starts as they are.
+    // search of weak fits: the starts were each measured and refined already; refining them
+    // again with the measured top changed the validation split's means by less than 0.005 cm
+    // / 0.005 deg (height only, nominal sizes; one or two scans moved 0.5-0.6 mm) while it
+    // took about 0.03 s of a 2064 x 1544 scan's height-only prediction. With one axis kept at
+    // the segments' guess (a side out of view), the top is too long or short along it, and a
+    // quarter-turned start can outscore the measured orientation (on validation scans whose
+    // frame cut a side): the measured one and the starts as they are.
     let (again, turns) = if measured == [true, true] {
         (vec![pose], QuarterTurns::Tried)
     } else {
