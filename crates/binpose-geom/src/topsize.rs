@@ -446,6 +446,14 @@ pub fn refine_pose_free_size_with(
     // search (hundreds of milliseconds) would chase the size error; the caller refines the
     // measured bin with the search afterwards when it needs it.
     let quick = cfg.without_search();
+    // Once a top is measured, its length lies along the pose's x by construction: the rounds'
+    // and the final refinements run without the quarter-turned hypothesis of a near-square
+    // top (it lays the measured length where the width was measured, and can win only by
+    // noise). The start, under the segments' guess, keeps it.
+    let measured_cfg = RefineConfig {
+        square_ratio: 0.0,
+        ..quick.clone()
+    };
     // The start is refined at full resolution (on a coarse stride, a weak start among
     // neighbours ended elsewhere); the rounds then refine on a coarse stride of the scan (the
     // measurement has its own, denser points; the pose between rounds only places the
@@ -468,13 +476,13 @@ pub fn refine_pose_free_size_with(
     // (The retries are decided and compared on the coarse rounds' fits. Deciding them on
     // full-resolution refits of each beginning changed no validation figure and turned one
     // dark stress view 1.6 cm off into a pose flagged reliable, at a score of 0.701.)
-    let mut best = measure_rounds(&pts, &coarse, start, guess, &quick)?;
+    let mut best = measure_rounds(&pts, &coarse, start, guess, &measured_cfg)?;
     // When that fit is weak, two more beginnings, each taken when it `replaces` the result:
     // 1. the start measured as it is: refined under a wrong top, a start a centimetre off can
     //    slide a decimetre away before the first measurement;
     let retry = |best: &Round| opts.retry_weak && cfg.is_weak(&best.0.fit);
     if retry(&best) {
-        if let Ok(t) = measure_rounds(&pts, &coarse, unrefined, guess, &quick) {
+        if let Ok(t) = measure_rounds(&pts, &coarse, unrefined, guess, &measured_cfg) {
             if replaces(&t, &best, false) {
                 best = t;
             }
@@ -493,7 +501,7 @@ pub fn refine_pose_free_size_with(
             guess.height_mm,
         )?;
         let shrunk = refine_pose(&fine, initial, &small, &quick)
-            .and_then(|st| measure_rounds(&pts, &coarse, st, &small, &quick));
+            .and_then(|st| measure_rounds(&pts, &coarse, st, &small, &measured_cfg));
         if let Ok(t) = shrunk {
             if t.2 == [true, true] && replaces(&t, &best, false) {
                 best = t;
@@ -501,7 +509,7 @@ pub fn refine_pose_free_size_with(
         }
     }
     let (r, bin, measured) = best;
-    let r = refine_pose(&fine, &r.pose, &bin, &quick)?;
+    let r = refine_pose(&fine, &r.pose, &bin, &measured_cfg)?;
     Ok(FreeSizeRefinement {
         refinement: r,
         top: TopSizeEstimate {
