@@ -14,6 +14,8 @@
 //! 2. **Refine.** [`refine_pose`] with the measured size, on a coarse stride of the scan
 //!    ([`RefineConfig::max_points`]); the best round (more axes measured; both measured: the
 //!    higher score; else the later round) is refined once at full resolution at the end.
+//!    These refinements leave out the quarter-turned hypothesis of a near-square top
+//!    ([`RefineConfig::square_ratio`]): the measured length lies along x by construction.
 //!
 //! When that fit is weak ([`RefineConfig::is_weak`]), the rounds run again from the start
 //! as it is (not refined under the guessed top, which can slide a start a centimetre off a
