@@ -365,4 +365,63 @@ mod tests {
             e.note
         );
     }
+
+    /// View 9 of validation scene 4 of the default dataset (`README.md`'s `xtask synth`
+    /// command: 75 / 5 / 5 scenes, seed 0): a 350 x 260 mm bin, and the shipped network's four
+    /// segments on that view. With the height alone the rounds measure the top about a
+    /// millimetre short and their best coarse fit is 0.19 degrees off in yaw; on the
+    /// full-resolution points it scores 0.904, a few thousandths above its own refinement, so
+    /// without the polish of `RefineConfig::polish_start` it was the result.
+    #[test]
+    fn the_height_only_fit_is_polished_at_full_resolution() {
+        use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
+        let spec = DatasetSpec {
+            root: std::path::PathBuf::new(),
+            train_scenes: 75,
+            val_scenes: 5,
+            test_scenes: 5,
+            views_per_scene: 20,
+            seed: 0,
+            test_seed: Some(crate::defaults::TEST_SEED),
+            config: SynthConfig::for_size(516, 386),
+            previews: false,
+            exr_compression: ExrCompression::Rle,
+        };
+        let planned = bin_synth::dataset::plan_scenes(&spec);
+        let scene = &planned[75 + 4];
+        assert_eq!(scene.dir, "synth_val_0004");
+        let sample = bin_synth::dataset::render_planned(&spec, scene, 9)
+            .unwrap()
+            .expect("the view renders");
+        let segments_mm = vec![
+            [101.175, -22.544, 1603.444, -39.431, 172.609, 1670.760],
+            [106.406, -25.119, 1608.535, -172.353, -189.861, 1490.185],
+            [-165.720, -194.263, 1496.691, -314.678, 7.660, 1567.324],
+            [-39.157, 174.786, 1670.561, -315.161, 7.281, 1562.281],
+        ];
+        let dets = Detections {
+            segments_mm,
+            scores: vec![1.0; 4],
+        };
+        let [_, _, h] = sample.truth.bin_dims_mm;
+        let size = BinSize::new(h, None).unwrap();
+        let e = solve(&dets, &size, SolverKind::Refined, &sample.cloud).unwrap();
+        let truth =
+            binpose_geom::Pose::from_matrix4_row_major(&sample.truth.transform_bin_to_camera)
+                .unwrap();
+        let err = pose_metrics::pose_errors(
+            truth.rotation.matrix(),
+            &truth.translation_mm,
+            e.pose.rotation.matrix(),
+            &e.pose.translation_mm,
+        )
+        .unwrap();
+        assert!(
+            err.e_re_deg < 0.1 && err.e_te_cm < 0.1,
+            "{:.3} cm {:.3} deg, top {:?}",
+            err.e_te_cm,
+            err.e_re_deg,
+            e.top_mm
+        );
+    }
 }

@@ -28,7 +28,8 @@
 //!    ([`FitQuality::edge_drop`]), so a rectangle laid on the floor loses to the bin. The 180 degree twin about z is the same rectangle (the fit
 //!    is symmetric under it), so it needs no run of its own. The start pose is scored the same
 //!    way; when the refined pose does not score
-//!    higher, the start comes back with `improved = false`.
+//!    higher, the start comes back with `improved = false` (unless the start is itself a fit
+//!    and the result only polishes it: [`RefineConfig::polish_start`]).
 //!
 //! Points are camera-frame millimetres; `(0, 0, 0)` and non-finite points are missing and skipped.
 //! Clutter inside the bin below the rim and the floor fall outside the bands and are never used;
@@ -96,6 +97,14 @@ pub struct RefineConfig {
     pub score_sigma_mm: f64,
     /// Seed of the RANSAC sampler (the result is deterministic).
     pub seed: u64,
+    /// Whether the start is itself a fit of these points (a refinement on a coarse stride of
+    /// them): then a result that only polishes it (turned at most [`POLISH_TURN_DEG`], moved
+    /// at most [`POLISH_SHIFT_MM`]) replaces it even when it scores lower. The score (a
+    /// boundary RMS cut at 3 mm, times the coverage and edge factors) ranks such near twins by
+    /// noise: it kept coarse fits a tenth or two of a degree of yaw off over their own
+    /// full-resolution refinements. `false` (the default): a result replaces the start only
+    /// when it scores higher.
+    pub polish_start: bool,
 }
 
 impl Default for RefineConfig {
@@ -121,6 +130,7 @@ impl Default for RefineConfig {
             min_points: 40,
             score_sigma_mm: 3.0,
             seed: 0x5eed,
+            polish_start: false,
         }
     }
 }
@@ -180,7 +190,8 @@ pub struct Refinement {
     pub fit: FitQuality,
     /// Fit quality of `start_pose`.
     pub start_fit: FitQuality,
-    /// Whether `pose` scores higher than `start_pose` (if not, `pose == start_pose`).
+    /// Whether `pose` replaced `start_pose`: it scores higher, or polishes a start that is a
+    /// fit ([`RefineConfig::polish_start`]); if not, `pose == start_pose`.
     pub improved: bool,
     /// Which hypothesis won: 0 the start, 1 the 90 degree alternative, 2.. the offsets.
     pub hypothesis: usize,
@@ -1310,6 +1321,21 @@ fn offset_hypotheses(centre: &Pose, cfg: &RefineConfig, far: bool) -> Vec<Pose> 
     out
 }
 
+/// Largest turn (degrees) of a result that polishes its start ([`RefineConfig::polish_start`]).
+pub const POLISH_TURN_DEG: f64 = 0.5;
+
+/// Largest move (mm) of a result that polishes its start ([`RefineConfig::polish_start`]).
+/// (Without a bound, three views of the dark validation twin, height only, ended 18-62 cm
+/// off: a weak start's refinement is another fit, not a polish.)
+pub const POLISH_SHIFT_MM: f64 = 5.0;
+
+/// Whether `pose` is a polish of `start`: turned at most [`POLISH_TURN_DEG`] (the 180 degree
+/// twin counting as no turn) and moved at most [`POLISH_SHIFT_MM`].
+fn is_polish(start: &Pose, pose: &Pose) -> bool {
+    turn_deg(start, pose) <= POLISH_TURN_DEG
+        && (pose.translation_mm - start.translation_mm).norm() <= POLISH_SHIFT_MM
+}
+
 /// The turn from `from` to `to` (degrees), the 180 degree twin about the bin's z axis
 /// counting as no turn (the same rectangle).
 fn turn_deg(from: &Pose, to: &Pose) -> f64 {
@@ -1482,14 +1508,18 @@ pub fn refine_pose(
         (None, None) => None,
     };
     match best {
-        Some((k, pose, fit)) if fit.score > start_fit.score => Ok(Refinement {
-            pose,
-            start_pose: *initial,
-            fit,
-            start_fit,
-            improved: true,
-            hypothesis: k,
-        }),
+        Some((k, pose, fit))
+            if fit.score > start_fit.score || (cfg.polish_start && is_polish(initial, &pose)) =>
+        {
+            Ok(Refinement {
+                pose,
+                start_pose: *initial,
+                fit,
+                start_fit,
+                improved: true,
+                hypothesis: k,
+            })
+        }
         Some(_) => Ok(Refinement {
             pose: *initial,
             start_pose: *initial,

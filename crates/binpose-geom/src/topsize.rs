@@ -456,6 +456,13 @@ pub fn refine_pose_free_size_with(
         square_ratio: 0.0,
         ..quick.clone()
     };
+    // The final refinement's start is a round's fit on the coarse stride: its full-resolution
+    // refinement polishes it (see `RefineConfig::polish_start`; on the validation split this
+    // took the height-only rotation mean 0.027 -> 0.024 deg).
+    let final_cfg = RefineConfig {
+        polish_start: true,
+        ..measured_cfg.clone()
+    };
     // The start is refined at full resolution (on a coarse stride, a weak start among
     // neighbours ended elsewhere); the rounds then refine on a coarse stride of the scan (the
     // measurement has its own, denser points; the pose between rounds only places the
@@ -511,7 +518,7 @@ pub fn refine_pose_free_size_with(
         }
     }
     let (r, bin, measured) = best;
-    let r = refine_pose(&fine, &r.pose, &bin, &measured_cfg)?;
+    let r = refine_pose(&fine, &r.pose, &bin, &final_cfg)?;
     Ok(FreeSizeRefinement {
         refinement: r,
         top: TopSizeEstimate {
