@@ -293,6 +293,33 @@ mod tests {
         assert_eq!(n, 2 * sets.len());
     }
 
+    /// The refined solver's pose on a rendered view with the height alone, from four segments
+    /// (score 1 each), and its errors against the view's truth.
+    fn solve_height_only(
+        sample: &bin_synth::SynthSample,
+        segments_mm: Vec<[f64; 6]>,
+    ) -> (binpose::pipeline::Estimate, pose_metrics::PoseErrors) {
+        use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
+        let dets = Detections {
+            scores: vec![1.0; segments_mm.len()],
+            segments_mm,
+        };
+        let [_, _, h] = sample.truth.bin_dims_mm;
+        let size = BinSize::new(h, None).unwrap();
+        let e = solve(&dets, &size, SolverKind::Refined, &sample.cloud).unwrap();
+        let truth =
+            binpose_geom::Pose::from_matrix4_row_major(&sample.truth.transform_bin_to_camera)
+                .unwrap();
+        let err = pose_metrics::pose_errors(
+            truth.rotation.matrix(),
+            &truth.translation_mm,
+            e.pose.rotation.matrix(),
+            &e.pose.translation_mm,
+        )
+        .unwrap();
+        (e, err)
+    }
+
     /// View 5 of scene 2 of the flange set's 15-scene validation twin: a bin 350 x 260 mm
     /// seen 28 degrees off its axis, its flange about 20 mm wide and 10 mm below the rim, and
     /// the shipped network's four segments on that view. With the height alone, the first fit
@@ -302,7 +329,6 @@ mod tests {
     /// height above the support and refined there, the rim is found.
     #[test]
     fn an_unreliable_fit_sunk_onto_a_flange_is_lifted_onto_the_rim() {
-        use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
         let mut config = SynthConfig::for_size(516, 386);
         Stress::Flange.apply(&mut config);
         let spec = DatasetSpec {
@@ -329,23 +355,7 @@ mod tests {
             [-78.313, -231.339, 1280.307, -230.459, -9.679, 1352.749],
             [64.998, 140.669, 1497.653, -226.230, -9.767, 1344.636],
         ];
-        let dets = Detections {
-            segments_mm,
-            scores: vec![1.0; 4],
-        };
-        let [_, _, h] = sample.truth.bin_dims_mm;
-        let size = BinSize::new(h, None).unwrap();
-        let e = solve(&dets, &size, SolverKind::Refined, &sample.cloud).unwrap();
-        let truth =
-            binpose_geom::Pose::from_matrix4_row_major(&sample.truth.transform_bin_to_camera)
-                .unwrap();
-        let err = pose_metrics::pose_errors(
-            truth.rotation.matrix(),
-            &truth.translation_mm,
-            e.pose.rotation.matrix(),
-            &e.pose.translation_mm,
-        )
-        .unwrap();
+        let (e, err) = solve_height_only(&sample, segments_mm);
         let top = e.top_mm.unwrap();
         assert!(
             err.e_te_cm < 0.3 && err.e_re_deg < 0.3,
@@ -374,7 +384,6 @@ mod tests {
     /// without the polish of `RefineConfig::polish_start` it was the result.
     #[test]
     fn the_height_only_fit_is_polished_at_full_resolution() {
-        use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
         let spec = DatasetSpec {
             root: std::path::PathBuf::new(),
             train_scenes: 75,
@@ -399,23 +408,7 @@ mod tests {
             [-165.720, -194.263, 1496.691, -314.678, 7.660, 1567.324],
             [-39.157, 174.786, 1670.561, -315.161, 7.281, 1562.281],
         ];
-        let dets = Detections {
-            segments_mm,
-            scores: vec![1.0; 4],
-        };
-        let [_, _, h] = sample.truth.bin_dims_mm;
-        let size = BinSize::new(h, None).unwrap();
-        let e = solve(&dets, &size, SolverKind::Refined, &sample.cloud).unwrap();
-        let truth =
-            binpose_geom::Pose::from_matrix4_row_major(&sample.truth.transform_bin_to_camera)
-                .unwrap();
-        let err = pose_metrics::pose_errors(
-            truth.rotation.matrix(),
-            &truth.translation_mm,
-            e.pose.rotation.matrix(),
-            &e.pose.translation_mm,
-        )
-        .unwrap();
+        let (e, err) = solve_height_only(&sample, segments_mm);
         assert!(
             err.e_re_deg < 0.1 && err.e_te_cm < 0.1,
             "{:.3} cm {:.3} deg, top {:?}",
