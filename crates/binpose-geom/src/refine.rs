@@ -171,7 +171,8 @@ pub struct FitQuality {
     /// 25-60 mm outside that side which lie at rim height rather than below it. A bin's
     /// outline has floor or walls below it outside (1); a rectangle fitted on the floor or on a
     /// large flat top has the same plane continuing past it (near 0). Sides without data
-    /// count as dropping.
+    /// count as dropping. "At rim height" is the rim's own level: a flange a few mm below it
+    /// (a distinct level of the heights there) drops.
     pub edge_drop: f64,
     /// `coverage * clear * edge_drop * exp(-(inlier_rms^2 + boundary_rms^2) / (2 sigma^2))`,
     /// in `[0, 1]`, where `clear` is the fraction of ring points not above the rim (up to
@@ -1102,6 +1103,8 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     let mut inner: Vec<(Vector3<f64>, f64)> = Vec::new();
     // Per side: points just outside it at rim height, and all points there up to rim height.
     let mut beyond = [(0usize, 0usize); 4];
+    // Points beyond the sides within the plane band: their side and height.
+    let mut at_rim_height: Vec<(usize, f64)> = Vec::new();
     for p in points {
         let b = to_bin.apply(p);
         let dz = b.z - geo.top_z;
@@ -1114,7 +1117,7 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
             };
             beyond[side].1 += 1;
             if dz >= -tol {
-                beyond[side].0 += 1;
+                at_rim_height.push((side, dz));
             }
         }
         if out <= 3.0 && out >= -cfg.ring_inner_mm && dz.abs() <= 2.0 * tol {
@@ -1135,6 +1138,25 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     // above it (the rim, when the pose sits on a flange) contradicts the pose.
     let dz: Vec<f64> = ring.iter().map(|r| r.1).collect();
     let (lo, hi) = face_band(&dz, tol);
+    // The surface going on at the rim's height beyond a side is the rim's own level: a flange
+    // a few mm below it, a distinct level among the ring's and the beyond points' heights,
+    // drops (counted as going on, a flange wider than 25 mm took the true pose's score under
+    // a pose tilted or widened onto the flange).
+    let beyond_lo = if at_rim_height.is_empty() {
+        -tol
+    } else {
+        let all: Vec<f64> = dz
+            .iter()
+            .copied()
+            .chain(at_rim_height.iter().map(|b| b.1))
+            .collect();
+        face_band(&all, tol).0
+    };
+    for &(side, z) in &at_rim_height {
+        if z >= beyond_lo {
+            beyond[side].0 += 1;
+        }
+    }
     // A pose on a flange as wide as the ring, its outline the flange's: the rim's top face,
     // the topmost level around the outline, lies above it farther inside, and contradicts it.
     let (face_lo, face_hi) = if inner.len() >= (cfg.min_points / 4).max(1) {

@@ -572,6 +572,27 @@ fn a_flange_below_the_rim_is_not_the_top() {
     }
 }
 
+/// A flange 40 mm wide, 4 mm below the rim (within the plane band), reaches into the band
+/// 25-60 mm outside the outline where `edge_drop` looks for the surface going on at rim
+/// height: it is a level of its own below the rim, so the true pose's outline still drops
+/// there (counted as the rim going on, it took the true pose's score from 0.98 to 0.47 on a
+/// generator's flanged bin), while a surface at the rim's own level still counts
+/// (`rectangle_on_open_floor_scores_low`).
+#[test]
+fn a_wide_flange_below_the_rim_drops_at_the_outline() {
+    let gt = truth();
+    let b = bin();
+    let cfg = RefineConfig::default();
+    for (seed, drop) in [(23, 4.0), (24, 3.5)] {
+        let pts = scene_with_flange(&b, &gt, 40.0, drop, seed);
+        let fit = score_pose(&pts, &gt, &b, &cfg).unwrap();
+        assert!(
+            fit.edge_drop > 0.9 && fit.score > 0.6,
+            "drop {drop}: {fit:?}"
+        );
+    }
+}
+
 /// A bin whose contents stand above its rim: two boxes' tops 25 mm above it, 60 mm inside the
 /// walls, covering most of the inner area (the tall-clutter stress set).
 fn scene_with_contents_above(bin: &BinBox, pose: &Pose, seed: u64) -> Vec<[f32; 3]> {
