@@ -293,6 +293,30 @@ mod tests {
         assert_eq!(n, 2 * sets.len());
     }
 
+    /// View `view` of scene `scene` of a stress set's 15-scene validation twin (`xtask synth
+    /// --stress NAME --stress-val --val-scenes 15`), rendered in memory.
+    fn twin_view(stress: Stress, scene: usize, view: u32) -> bin_synth::SynthSample {
+        let mut config = SynthConfig::for_size(516, 386);
+        stress.apply(&mut config);
+        let spec = DatasetSpec {
+            root: std::path::PathBuf::new(),
+            train_scenes: 0,
+            val_scenes: 15,
+            test_scenes: 0,
+            views_per_scene: 20,
+            seed: stress.val_seed(),
+            test_seed: Some(stress.seed()),
+            config,
+            previews: false,
+            exr_compression: ExrCompression::Zip16,
+        };
+        let planned = bin_synth::dataset::plan_scenes(&spec);
+        assert_eq!(planned[scene].dir, format!("synth_val_{scene:04}"));
+        bin_synth::dataset::render_planned(&spec, &planned[scene], view)
+            .unwrap()
+            .expect("the view renders")
+    }
+
     /// The refined solver's pose on a rendered view with the height alone, from four segments
     /// (score 1 each), and its errors against the view's truth.
     fn solve_height_only(
@@ -320,6 +344,31 @@ mod tests {
         (e, err)
     }
 
+    /// Asserts that a pose is within `limit` cm and `limit` degrees of the truth and, when
+    /// `top` is given, that its top is within `top.1` mm of `top.0` on each axis.
+    fn assert_close(
+        e: &binpose::pipeline::Estimate,
+        err: &pose_metrics::PoseErrors,
+        limit: f64,
+        top: Option<([f64; 2], f64)>,
+    ) {
+        let found = e.top_mm.unwrap_or([f64::NAN; 2]);
+        assert!(
+            err.e_te_cm < limit && err.e_re_deg < limit,
+            "{:.3} cm {:.3} deg, top {found:?}, fit {:?}, support {:?}",
+            err.e_te_cm,
+            err.e_re_deg,
+            e.fit,
+            e.support_mm
+        );
+        if let Some((want, tol)) = top {
+            assert!(
+                (found[0] - want[0]).abs() < tol && (found[1] - want[1]).abs() < tol,
+                "top {found:?}, want {want:?}"
+            );
+        }
+    }
+
     /// View 5 of scene 2 of the flange set's 15-scene validation twin: a bin 350 x 260 mm
     /// seen 28 degrees off its axis, its flange about 20 mm wide and 10 mm below the rim, and
     /// the shipped network's four segments on that view. With the height alone, the first fit
@@ -329,26 +378,7 @@ mod tests {
     /// height above the support and refined there, the rim is found.
     #[test]
     fn an_unreliable_fit_sunk_onto_a_flange_is_lifted_onto_the_rim() {
-        let mut config = SynthConfig::for_size(516, 386);
-        Stress::Flange.apply(&mut config);
-        let spec = DatasetSpec {
-            root: std::path::PathBuf::new(),
-            train_scenes: 0,
-            val_scenes: 15,
-            test_scenes: 0,
-            views_per_scene: 20,
-            seed: Stress::Flange.val_seed(),
-            test_seed: Some(Stress::Flange.seed()),
-            config,
-            previews: false,
-            exr_compression: ExrCompression::Zip16,
-        };
-        let planned = bin_synth::dataset::plan_scenes(&spec);
-        let scene = &planned[2];
-        assert_eq!(scene.dir, "synth_val_0002");
-        let sample = bin_synth::dataset::render_planned(&spec, scene, 5)
-            .unwrap()
-            .expect("the view renders");
+        let sample = twin_view(Stress::Flange, 2, 5);
         let segments_mm = vec![
             [203.879, -74.930, 1427.185, 62.687, 141.437, 1498.661],
             [208.812, -76.783, 1433.237, -82.982, -226.270, 1278.970],
@@ -356,18 +386,7 @@ mod tests {
             [64.998, 140.669, 1497.653, -226.230, -9.767, 1344.636],
         ];
         let (e, err) = solve_height_only(&sample, segments_mm);
-        let top = e.top_mm.unwrap();
-        assert!(
-            err.e_te_cm < 0.3 && err.e_re_deg < 0.3,
-            "{:.2} cm {:.2} deg, top {top:?}, support {:?}",
-            err.e_te_cm,
-            err.e_re_deg,
-            e.support_mm
-        );
-        assert!(
-            (top[0] - 350.1).abs() < 3.0 && (top[1] - 259.7).abs() < 3.0,
-            "top {top:?}"
-        );
+        assert_close(&e, &err, 0.3, Some(([350.1, 259.7], 3.0)));
         assert!(e.reliable, "{:?}", e.fit);
         assert!(
             e.note.as_deref().is_some_and(|n| n.contains("lifted")),
@@ -409,12 +428,45 @@ mod tests {
             [-39.157, 174.786, 1670.561, -315.161, 7.281, 1562.281],
         ];
         let (e, err) = solve_height_only(&sample, segments_mm);
-        assert!(
-            err.e_re_deg < 0.1 && err.e_te_cm < 0.1,
-            "{:.3} cm {:.3} deg, top {:?}",
-            err.e_te_cm,
-            err.e_re_deg,
-            e.top_mm
-        );
+        assert_close(&e, &err, 0.1, None);
+    }
+
+    /// View 16 of scene 7 of the dark set's 15-scene validation twin: a dark 440 x 205 mm bin
+    /// with few returns, and the shipped network's four segments on that view (they fit the
+    /// scan weakly). Among the scan's rim candidates at the bin's height was a 123 x 69 mm
+    /// patch whose plane faces away from the camera (110 degrees from the line of sight, a
+    /// wall seen edge-on): refined to 217 x 123 mm it outscored the bin's rim (0.83 against
+    /// 0.70) and was flagged reliable 34 cm off. A candidate that does not face the camera is
+    /// no rim.
+    #[test]
+    fn a_patch_seen_edge_on_is_not_the_rim() {
+        let sample = twin_view(Stress::Dark, 7, 16);
+        let segments_mm = vec![
+            [472.620, 69.102, 978.995, 31.431, 369.773, 911.369],
+            [475.244, 75.386, 978.216, 44.369, -354.506, 1181.164],
+            [85.790, -354.247, 1181.208, -364.225, -52.401, 1118.078],
+            [51.358, 368.219, 904.742, -365.939, -55.747, 1124.012],
+        ];
+        let (e, err) = solve_height_only(&sample, segments_mm);
+        assert_close(&e, &err, 0.3, Some(([440.0, 205.0], 5.0)));
+    }
+
+    /// View 2 of scene 6 of the dark set's 15-scene validation twin: a dark 577 x 225 mm bin,
+    /// the network's four segments fitting the scan weakly. Of the two rim candidates from the
+    /// scan, one refined to the bin (574 x 223 mm, both axes measured, score 0.75); the other,
+    /// an 88 x 69 mm patch seen 62 degrees off its normal, measured neither axis and scored
+    /// 0.81 for the little outline its guessed top had to cover: it won, 69 cm off. A top
+    /// measured along an axis ranks first (`FitRank`).
+    #[test]
+    fn a_measured_top_outranks_a_guessed_one() {
+        let sample = twin_view(Stress::Dark, 6, 2);
+        let segments_mm = vec![
+            [397.155, -210.214, 1156.142, 211.805, 144.872, 1346.812],
+            [371.995, -193.161, 1153.536, -197.755, -430.234, 1053.356],
+            [243.634, 127.807, 1327.696, -384.689, -118.184, 1209.358],
+            [-189.340, -455.554, 1021.806, -361.694, -99.704, 1195.314],
+        ];
+        let (e, err) = solve_height_only(&sample, segments_mm);
+        assert_close(&e, &err, 0.3, None);
     }
 }

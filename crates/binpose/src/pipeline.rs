@@ -1010,6 +1010,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
     let weak = from_segments
         .as_ref()
         .map_or(true, |r| cfg.is_weak(&r.0.fit));
+    let given = size.top_mm.is_some();
     let (r, top, top_source, from_scan) = match (weak, from_segments) {
         (false, Ok((r, t, s))) => (r, t, s, false),
         (_, first) => {
@@ -1024,7 +1025,9 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
                 scan_guesses(cloud, size).and_then(|g| refine_from(&g, size, cloud, &near_rim));
             match (first, second) {
                 // The higher score wins (see docs/refinement.md, "Which fit wins").
-                (Ok(f), Ok(s)) if s.0.fit.score > f.0.fit.score => (s.0, s.1, s.2, true),
+                (Ok(f), Ok(s)) if FitRank::of(&s, given).beats(&FitRank::of(&f, given)) => {
+                    (s.0, s.1, s.2, true)
+                }
                 (Ok(f), _) => (f.0, f.1, f.2, false),
                 (Err(_), Ok(s)) => (s.0, s.1, s.2, true),
                 (Err(e), Err(s)) => {
@@ -1201,6 +1204,7 @@ fn scan_guesses(cloud: &StructuredCloud, size: &BinSize) -> Result<Vec<(Pose, Op
         let [l, w] = f.rectangle_mm;
         BinDimensions::new(l, w, size.height_mm).is_ok()
             && !is_solid_top(cloud, &f.pose, f.rectangle_mm, size.height_mm)
+            && faces_the_camera(&f.pose, size.height_mm)
     });
     if found.is_empty() {
         bail!("no rim at the bin's height found in the scan");
@@ -1210,6 +1214,21 @@ fn scan_guesses(cloud: &StructuredCloud, size: &BinSize) -> Result<Vec<(Pose, Op
         .take(SCAN_STARTS)
         .map(|f| (f.pose, Some(f.rectangle_mm)))
         .collect())
+}
+
+/// Largest angle (degrees) between a rim candidate's normal and the line of sight from its
+/// centre to the camera. A top seen more obliquely shows too little of itself to be the bin's
+/// (the synthetic sets' bins are seen at most 46 degrees off); a plane seen edge-on or from
+/// behind is a wall or clutter (on the dark validation twin, two candidates at 62 and 110
+/// degrees, 88 x 69 and 123 x 69 mm, outscored the bin's rim).
+const MAX_VIEW_ANGLE_DEG: f64 = 70.0;
+
+/// Whether a posed top's rim faces the camera at the origin: its normal within
+/// [`MAX_VIEW_ANGLE_DEG`] of the line of sight to the rim's centre.
+fn faces_the_camera(pose: &Pose, height_mm: f64) -> bool {
+    let z = pose.axes().2;
+    let rim = pose.translation_mm + z * (height_mm / 2.0);
+    rim.norm() > 0.0 && z.angle(&-rim).to_degrees() <= MAX_VIEW_ANGLE_DEG
 }
 
 /// Whether the middle of a posed top (the central 60% of each side of `rect_mm`) is mostly
@@ -1316,7 +1335,7 @@ fn refine_measured(
     given: Option<[f64; 2]>,
     cfg: &RefineConfig,
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
-    let free = refine_free_size(cloud, from, cfg)?;
+    let free = refine_free_size(cloud, from, given.is_some(), cfg)?;
     // Both axes measured and a strong fit: the free-size fit ended with the refinement of this
     // top at full resolution, and that is the result. (Refining it again moves it by fractions
     // of a millimetre, and its quarter turn lays the measured length where the scan measured
@@ -1381,12 +1400,13 @@ fn refine_measured(
     ))
 }
 
-/// Height only: the pose and the top refined together from each start and its guess (no wide
-/// search; a score under a wrong top says little, so each start gets its own size estimate),
-/// the best final fit wins.
+/// Height only (or a given top that fits weakly, `top_given`): the pose and the top refined
+/// together from each start and its guess (no wide search; a score under a wrong top says
+/// little, so each start gets its own size estimate), the best final fit ([`FitRank`]) wins.
 fn refine_free_size(
     cloud: &StructuredCloud,
     from: &[(Pose, BinDimensions)],
+    top_given: bool,
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
     // (The free-size rounds never search around weak fits.) Each start without the retries
@@ -1394,17 +1414,19 @@ fn refine_free_size(
     // validation, height only: 0.15 cm / 0.06 deg with the retries per start, 0.16 / 0.09
     // this way, and a 2064 x 1544 scan whose paper start is weak 0.1 s faster).
     let opts = |retry_weak| FreeSizeOptions { retry_weak };
-    let best = best_free_size(cloud, from, cfg, &opts(false));
+    let best = best_free_size(cloud, from, top_given, cfg, &opts(false));
     match &best {
         Ok(b) if !cfg.is_weak(&b.refinement.fit) => best,
-        _ => best_free_size(cloud, from, cfg, &opts(true)),
+        _ => best_free_size(cloud, from, top_given, cfg, &opts(true)),
     }
 }
 
-/// The best-scoring free-size refinement of `from`'s starts.
+/// The best free-size refinement of `from`'s starts by [`FitRank`] (with `top_given`, every
+/// top counts as sized: an axis not measured keeps the given size).
 fn best_free_size(
     cloud: &StructuredCloud,
     from: &[(Pose, BinDimensions)],
+    top_given: bool,
     cfg: &RefineConfig,
     opts: &FreeSizeOptions,
 ) -> Result<binpose_geom::topsize::FreeSizeRefinement> {
@@ -1419,10 +1441,10 @@ fn best_free_size(
     for run in runs {
         match run {
             Ok(r) => {
-                if best
-                    .as_ref()
-                    .is_none_or(|b| r.refinement.fit.score > b.refinement.fit.score)
-                {
+                let rank = |x: &binpose_geom::topsize::FreeSizeRefinement| {
+                    FitRank::new(&x.refinement.fit, x.top.measured, top_given)
+                };
+                if best.as_ref().is_none_or(|b| rank(&r).beats(&rank(b))) {
                     best = Some(r);
                 }
             }
@@ -1435,6 +1457,41 @@ fn best_free_size(
             last_err.map_or(String::new(), |e| e.to_string())
         )
     })
+}
+
+/// How fits of the same scan are ranked: a fit whose top was measured along at least one axis
+/// (or given) first, then the higher score. A top measured along neither axis is only the
+/// start's guess, and a small guess scores high for the little outline it has to cover: on the
+/// dark validation twin, height only, such fits (87 x 69 mm on a 577 x 225 mm bin, a wall's
+/// patch) outscored the bin's rim measured on both axes (`docs/refinement.md`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct FitRank {
+    sized: bool,
+    score: f64,
+}
+
+impl FitRank {
+    /// A fit whose top was measured as `measured` says, or given (`top_given`).
+    fn new(fit: &FitQuality, measured: [bool; 2], top_given: bool) -> Self {
+        Self {
+            sized: top_given || measured.iter().any(|m| *m),
+            score: fit.score,
+        }
+    }
+
+    /// The rank of a refinement and where its top came from (`top_given`: the user gave one).
+    fn of(r: &(binpose_geom::refine::Refinement, [f64; 2], TopSource), top_given: bool) -> Self {
+        let measured = match r.2 {
+            TopSource::Scan { measured } => measured,
+            TopSource::Given => [true; 2],
+            TopSource::Segments | TopSource::Unknown => [false; 2],
+        };
+        Self::new(&r.0.fit, measured, top_given)
+    }
+
+    fn beats(&self, other: &Self) -> bool {
+        (self.sized, self.score) > (other.sized, other.score)
+    }
 }
 
 /// The starts and each turned 90 degrees about the bin's z axis: the network's long/short
