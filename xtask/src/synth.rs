@@ -395,28 +395,29 @@ mod tests {
         );
     }
 
-    /// View 9 of validation scene 4 of the default dataset (`README.md`'s `xtask synth`
-    /// command: 75 / 5 / 5 scenes, seed 0): a 350 x 260 mm bin, and the shipped network's four
+    /// View 9 of validation scene 4 of the default dataset (`crate::defaults`; the scenes do
+    /// not depend on how many training scenes come before them): a 350 x 260 mm bin, and the shipped network's four
     /// segments on that view. With the height alone the rounds measure the top about a
     /// millimetre short and their best coarse fit is 0.19 degrees off in yaw; on the
     /// full-resolution points it scores 0.904, a few thousandths above its own refinement, so
     /// without the polish of `RefineConfig::polish_start` it was the result.
     #[test]
     fn the_height_only_fit_is_polished_at_full_resolution() {
+        use crate::defaults;
         let spec = DatasetSpec {
             root: std::path::PathBuf::new(),
-            train_scenes: 75,
-            val_scenes: 5,
-            test_scenes: 5,
-            views_per_scene: 20,
-            seed: 0,
-            test_seed: Some(crate::defaults::TEST_SEED),
-            config: SynthConfig::for_size(516, 386),
+            train_scenes: 0,
+            val_scenes: defaults::VAL_SCENES,
+            test_scenes: defaults::TEST_SCENES,
+            views_per_scene: defaults::VIEWS,
+            seed: defaults::SEED,
+            test_seed: Some(defaults::TEST_SEED),
+            config: SynthConfig::for_size(defaults::SIZE.0, defaults::SIZE.1),
             previews: false,
             exr_compression: ExrCompression::Rle,
         };
         let planned = bin_synth::dataset::plan_scenes(&spec);
-        let scene = &planned[75 + 4];
+        let scene = &planned[4];
         assert_eq!(scene.dir, "synth_val_0004");
         let sample = bin_synth::dataset::render_planned(&spec, scene, 9)
             .unwrap()
@@ -434,12 +435,12 @@ mod tests {
     /// View 16 of scene 7 of the dark set's 15-scene validation twin: a dark 440 x 205 mm bin
     /// with few returns, and the shipped network's four segments on that view (they fit the
     /// scan weakly). Among the scan's rim candidates at the bin's height was a 123 x 69 mm
-    /// patch whose plane faces away from the camera (110 degrees from the line of sight, a
-    /// wall seen edge-on): refined to 217 x 123 mm it outscored the bin's rim (0.83 against
+    /// patch whose plane faces away from the camera (110 degrees from the line of sight):
+    /// refined to 217 x 123 mm it outscored the bin's rim (0.83 against
     /// 0.70) and was flagged reliable 34 cm off. A candidate that does not face the camera is
     /// no rim.
     #[test]
-    fn a_patch_seen_edge_on_is_not_the_rim() {
+    fn a_patch_facing_away_from_the_camera_is_not_the_rim() {
         let sample = twin_view(Stress::Dark, 7, 16);
         let segments_mm = vec![
             [472.620, 69.102, 978.995, 31.431, 369.773, 911.369],

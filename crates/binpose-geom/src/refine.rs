@@ -102,8 +102,10 @@ pub struct RefineConfig {
     /// at most [`POLISH_SHIFT_MM`]) replaces it even when it scores lower. The score (a
     /// boundary RMS cut at 3 mm, times the coverage and edge factors) ranks such near twins by
     /// noise: it kept coarse fits a tenth or two of a degree of yaw off over their own
-    /// full-resolution refinements. `false` (the default): a result replaces the start only
-    /// when it scores higher.
+    /// full-resolution refinements. A polish that would turn a strong start weak
+    /// ([`Self::is_weak`]) is not taken. `false` (the default): a result replaces the start
+    /// only when it scores higher.
+    #[serde(default)]
     pub polish_start: bool,
 }
 
@@ -1142,13 +1144,17 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     // a few mm below it, a distinct level among the ring's and the beyond points' heights,
     // drops (counted as going on, a flange wider than 25 mm took the true pose's score under
     // a pose tilted or widened onto the flange).
+    // (The beyond points thinned to at most the ring's count: a flange filling the band can
+    // hold many times the points of a thin rim's face, whose level would then fall under
+    // `LEVEL_SHARE` of the flange's and be no level at all.)
     let beyond_lo = if at_rim_height.is_empty() {
         -tol
     } else {
+        let stride = at_rim_height.len().div_ceil(dz.len().max(1)).max(1);
         let all: Vec<f64> = dz
             .iter()
             .copied()
-            .chain(at_rim_height.iter().map(|b| b.1))
+            .chain(at_rim_height.iter().step_by(stride).map(|b| b.1))
             .collect();
         face_band(&all, tol).0
     };
@@ -1531,7 +1537,11 @@ pub fn refine_pose(
     };
     match best {
         Some((k, pose, fit))
-            if fit.score > start_fit.score || (cfg.polish_start && is_polish(initial, &pose)) =>
+            if fit.score > start_fit.score
+                || (cfg.polish_start
+                    && pose != *initial
+                    && is_polish(initial, &pose)
+                    && (!cfg.is_weak(&fit) || cfg.is_weak(&start_fit))) =>
         {
             Ok(Refinement {
                 pose,

@@ -13,7 +13,8 @@
 //!    last value.
 //! 2. **Refine.** [`refine_pose`] with the measured size, on a coarse stride of the scan
 //!    ([`RefineConfig::max_points`]); the best round (more axes measured; both measured: the
-//!    higher score; else the later round) is refined once at full resolution at the end.
+//!    higher score; else the later round) is refined once at full resolution at the end,
+//!    a refinement that polishes its start ([`RefineConfig::polish_start`]).
 //!    These refinements leave out the quarter-turned hypothesis of a near-square top
 //!    ([`RefineConfig::square_ratio`]): the measured length lies along x by construction.
 //!

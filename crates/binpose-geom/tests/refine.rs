@@ -572,7 +572,7 @@ fn a_flange_below_the_rim_is_not_the_top() {
     }
 }
 
-/// A flange 40 mm wide, 4 mm below the rim (within the plane band), reaches into the band
+/// A flange 40 (or 70) mm wide, 4 mm below the rim (within the plane band), reaches into the band
 /// 25-60 mm outside the outline where `edge_drop` looks for the surface going on at rim
 /// height: it is a level of its own below the rim, so the true pose's outline still drops
 /// there (counted as the rim going on, it took the true pose's score from 0.98 to 0.47 on a
@@ -583,12 +583,13 @@ fn a_wide_flange_below_the_rim_drops_at_the_outline() {
     let gt = truth();
     let b = bin();
     let cfg = RefineConfig::default();
-    for (seed, drop) in [(23, 4.0), (24, 3.5)] {
-        let pts = scene_with_flange(&b, &gt, 40.0, drop, seed);
+    // (The 70 mm flange fills the band 25-60 mm outside the outline.)
+    for (seed, width, drop) in [(23, 40.0, 4.0), (24, 40.0, 3.5), (25, 70.0, 4.0)] {
+        let pts = scene_with_flange(&b, &gt, width, drop, seed);
         let fit = score_pose(&pts, &gt, &b, &cfg).unwrap();
         assert!(
             fit.edge_drop > 0.9 && fit.score > 0.6,
-            "drop {drop}: {fit:?}"
+            "width {width}, drop {drop}: {fit:?}"
         );
     }
 }

@@ -1024,7 +1024,8 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
             let second =
                 scan_guesses(cloud, size).and_then(|g| refine_from(&g, size, cloud, &near_rim));
             match (first, second) {
-                // The higher score wins (see docs/refinement.md, "Which fit wins").
+                // A sized top first, then the higher score (`FitRank`; docs/refinement.md,
+                // "Which fit wins").
                 (Ok(f), Ok(s)) if FitRank::of(&s, given).beats(&FitRank::of(&f, given)) => {
                     (s.0, s.1, s.2, true)
                 }
@@ -1218,9 +1219,9 @@ fn scan_guesses(cloud: &StructuredCloud, size: &BinSize) -> Result<Vec<(Pose, Op
 
 /// Largest angle (degrees) between a rim candidate's normal and the line of sight from its
 /// centre to the camera. A top seen more obliquely shows too little of itself to be the bin's
-/// (the synthetic sets' bins are seen at most 46 degrees off); a plane seen edge-on or from
-/// behind is a wall or clutter (on the dark validation twin, two candidates at 62 and 110
-/// degrees, 88 x 69 and 123 x 69 mm, outscored the bin's rim).
+/// (the synthetic sets' bins are seen at most 46 degrees off); a plane seen nearly edge-on or
+/// from behind is a wall or clutter (on the dark validation twin a 123 x 69 mm candidate
+/// facing away from the camera, 110 degrees off, outscored the bin's rim once refined).
 const MAX_VIEW_ANGLE_DEG: f64 = 70.0;
 
 /// Whether a posed top's rim faces the camera at the origin: its normal within
@@ -1462,8 +1463,10 @@ fn best_free_size(
 /// How fits of the same scan are ranked: a fit whose top was measured along at least one axis
 /// (or given) first, then the higher score. A top measured along neither axis is only the
 /// start's guess, and a small guess scores high for the little outline it has to cover: on the
-/// dark validation twin, height only, such fits (87 x 69 mm on a 577 x 225 mm bin, a wall's
-/// patch) outscored the bin's rim measured on both axes (`docs/refinement.md`).
+/// dark validation twin, height only, such a fit (88 x 69 mm on a 577 x 225 mm bin, a wall's
+/// patch) outscored the bin's rim measured on both axes (`docs/refinement.md`). One measured
+/// axis counts as sized, as two do: a close view's bin, its rim cut by the frame along one
+/// axis, must not lose to a smaller object measured on both.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct FitRank {
     sized: bool,
