@@ -371,13 +371,14 @@ mod tests {
 
     /// View 5 of scene 2 of the flange set's 15-scene validation twin: a bin 350 x 260 mm
     /// seen 28 degrees off its axis, its flange about 20 mm wide and 10 mm below the rim, and
-    /// the shipped network's four segments on that view. With the height alone, the first fit
+    /// the shipped network's four segments on that view. With the height alone the first fit
     /// settles on the flange's outline (388 x 285 mm) with its plane tilted between flange and
-    /// rim: it fits unreliably (score about 0.5, not weak enough for the retries) and sinks
-    /// 4.5 mm into the support, less than the sink that flags a pose. Lifted onto the bin's
-    /// height above the support and refined there, the rim is found.
+    /// rim, 4.5 mm sunk into the support. Inside that outline the rim's face is a step up on
+    /// three sides (`ledge_step`): shrunk to the step side by side and moved onto the face's
+    /// own plane, the fit is the bin's (before, a lift onto the bin's height above the support
+    /// found it).
     #[test]
-    fn an_unreliable_fit_sunk_onto_a_flange_is_lifted_onto_the_rim() {
+    fn a_fit_sunk_onto_a_flange_is_taken_onto_the_rim() {
         let sample = twin_view(Stress::Flange, 2, 5);
         let segments_mm = vec![
             [203.879, -74.930, 1427.185, 62.687, 141.437, 1498.661],
@@ -388,11 +389,6 @@ mod tests {
         let (e, err) = solve_height_only(&sample, segments_mm);
         assert_close(&e, &err, 0.3, Some(([350.1, 259.7], 3.0)));
         assert!(e.reliable, "{:?}", e.fit);
-        assert!(
-            e.note.as_deref().is_some_and(|n| n.contains("lifted")),
-            "{:?}",
-            e.note
-        );
     }
 
     /// View 9 of validation scene 4 of the default dataset (`crate::defaults`; the scenes do
@@ -469,5 +465,44 @@ mod tests {
         ];
         let (e, err) = solve_height_only(&sample, segments_mm);
         assert_close(&e, &err, 0.3, None);
+    }
+
+    /// View 7 of scene 3 of the dark set's 15-scene validation twin: a dark 521 x 320 mm bin
+    /// whose 18 mm flange lies 12.4 mm below its 5 mm rim, and the network's four segments on
+    /// that view (about 690 mm long: they fit the scan weakly). With the height alone the fit
+    /// sat on the flange (553 x 353 mm, 1.24 cm off) and was flagged reliable: the rim, more
+    /// than twice the plane band above it, was out of reach of the measurement's and the
+    /// score's levels. The heights' profile across each side steps up 12 mm where the flange
+    /// ends (`ledge_step` looks up to 20 mm), and the fit is taken off the ledge.
+    #[test]
+    fn a_rim_far_above_its_flange_is_the_top() {
+        let sample = twin_view(Stress::Dark, 3, 7);
+        let segments_mm = vec![
+            [386.086, -325.860, 1373.550, -304.478, -321.189, 1406.769],
+            [411.474, 289.311, 1350.916, -287.301, 298.891, 1393.101],
+            [-277.706, -359.822, 1393.264, -260.431, 327.837, 1384.707],
+            [383.185, -361.256, 1364.250, 407.545, 320.968, 1348.752],
+        ];
+        let (e, err) = solve_height_only(&sample, segments_mm);
+        assert_close(&e, &err, 0.1, Some(([520.9, 320.1], 4.0)));
+    }
+
+    /// View 1 of scene 14 of the dark set's 15-scene validation twin: a dark 710 x 350 mm bin
+    /// whose 23 mm flange lies 7.7 mm below its 5.6 mm rim, under 1-3 mm of noise, and the
+    /// network's four segments on that view. To a histogram of their heights rim and flange
+    /// are one level; with the height alone the fit settled on the flange's outline (752 x
+    /// 391 mm, 0.77 cm off). Across each side the heights' profile steps up where the flange
+    /// ends (`ledge_step`), and the fit is taken off the ledge onto the rim.
+    #[test]
+    fn a_noisy_rim_a_step_above_its_flange_is_the_top() {
+        let sample = twin_view(Stress::Dark, 14, 1);
+        let segments_mm = vec![
+            [485.444, 72.527, 1593.950, -328.506, 269.537, 1434.941],
+            [372.027, -398.194, 1510.615, -421.958, -233.881, 1337.545],
+            [-309.843, 302.736, 1423.545, -434.741, -228.827, 1313.955],
+            [500.335, 88.216, 1599.544, 375.268, -435.924, 1492.105],
+        ];
+        let (e, err) = solve_height_only(&sample, segments_mm);
+        assert_close(&e, &err, 0.2, Some(([710.3, 349.9], 4.0)));
     }
 }

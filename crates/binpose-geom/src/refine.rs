@@ -405,6 +405,15 @@ const LEVEL_MAX_BINS: usize = 4096;
 /// Surfaces closer than this along the bin's z are one level (mm): a flange's upper face a
 /// millimetre or two below the rim is within a sensor's noise of it.
 const LEVEL_GAP_MM: f64 = 2.5;
+/// How far above a posed top (mm) [`ledge_step`] looks for the rim's top face of a pose that
+/// sits on a flange or ledge below the rim: a flange's upper face lies a few mm to a couple of
+/// centimetres below the rim (the generator's 1-15 mm), beyond the plane band's `2 tol`.
+/// (Levels up to this height tried elsewhere, not kept: in the plane step's lift, one
+/// validation view's start was lifted onto a level 12 mm above it and the fit ended 10.6 cm
+/// off; in the score's and the top-size measurement's topmost level, contents up to 20 mm
+/// above the rim read as its face and three tall-clutter twin views went 0.02-0.06 cm ->
+/// 1.4-8.4 cm off.)
+pub(crate) const LEDGE_RISE_MM: f64 = 20.0;
 /// A level counts when it holds at least this share of the largest level's points.
 const LEVEL_SHARE: f64 = 0.15;
 
@@ -611,6 +620,227 @@ pub(crate) fn topmost_face_band(
         .get(i + 1)
         .map_or(face + tol, |up| 0.5 * (face + up.centre));
     (lo.max(-2.0 * tol), hi.min(2.0 * tol))
+}
+
+/// How far inside the posed outline (mm) [`ledge_step`] looks for the rim above a flange the
+/// pose sits on: the widest flange expected (30 mm) and the thickest wall (10 mm), and a margin.
+const LEDGE_REACH_MM: f64 = 45.0;
+/// Width (mm) of the strip inside the posed outline whose heights are the pose's own level in
+/// [`ledge_step`], and of the window a step is looked for in.
+const LEDGE_WINDOW_MM: usize = 3;
+/// Fewest points of a 1 mm bin of [`ledge_step`]'s profile (a window needs three times this).
+const LEDGE_BIN_MIN: usize = 6;
+/// Least density of the rim's face in [`ledge_step`], as a share of the outer strip's.
+const LEDGE_DENSITY: f64 = 0.25;
+/// Widest rim face (mm across the side) [`ledge_step`] takes: the generator's walls are 3-10 mm
+/// thick; a wider face a step up is the contents' top against the wall (the tall-clutter
+/// twin).
+const LEDGE_FACE_MAX_MM: usize = 15;
+/// Most window positions in a row (1 mm apart) whose 3 mm windows hold too few points that
+/// [`ledge_step`] crosses between the flange and the rim: the rim's outer face hides the
+/// flange's inner edge from a camera looking past it.
+const LEDGE_GAP_MM: usize = 5;
+
+/// A step up inside the posed outline ([`ledge_step`]): the pose sits on a flange or ledge and
+/// the rim's top face lies `rise_mm` above it, `inset_mm[side]` inside the posed side (sides
+/// as [`Geometry::sides`]; `None` where no step was seen).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Ledge {
+    pub(crate) rise_mm: f64,
+    pub(crate) inset_mm: [Option<f64>; 4],
+}
+
+/// The side of the posed outline (as [`Geometry::sides`]) nearest a bin-frame point.
+fn nearest_side(b: &Vector3<f64>, geo: &Geometry) -> usize {
+    if b.x.abs() - geo.half_l >= b.y.abs() - geo.half_w {
+        usize::from(b.x < 0.0)
+    } else {
+        2 + usize::from(b.y < 0.0)
+    }
+}
+
+impl Ledge {
+    /// Whether a bin-frame point lies inward of the step on its side (on the rim's face, not the
+    /// flange the pose sits on).
+    pub(crate) fn holds(&self, b: &Vector3<f64>, geo: &Geometry) -> bool {
+        self.inset_mm[nearest_side(b, geo)].is_some_and(|a| -geo.outside(b) >= a)
+    }
+}
+
+fn median_of(v: &mut [f64]) -> f64 {
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+/// Whether the posed top sits on a ledge below the rim: on each side, the heights of the
+/// points inside the posed outline (bin frame) form a profile against the inward distance
+/// (1 mm bins, medians); a side steps up where a 3 mm window's median lies at least
+/// `LEVEL_GAP_MM` above the outermost 3 mm's (the pose's own level), the flange's inner edge,
+/// with points from the outline up to it (gaps up to `LEDGE_GAP_MM`), and the face up there
+/// is dense (`LEDGE_DENSITY`) and no wider than a wall (`LEDGE_FACE_MAX_MM`). A ledge is at
+/// least two sides stepping up, and at least half the sides with points at the outline.
+/// Heights within `[-2 tol, max(2 tol, LEDGE_RISE_MM)]` only.
+///
+/// Medians over the whole side see a step that a sensor's noise hides from a histogram of
+/// heights: a rim 6 mm above a flange under 2.5 mm of noise is no distinct level of
+/// [`levels`], yet its profile steps up by 4 mm where the flange ends.
+pub(crate) fn ledge_step(points: &[Vector3<f64>], geo: &Geometry, tol: f64) -> Option<Ledge> {
+    const BINS: usize = LEDGE_REACH_MM as usize;
+    let up = LEDGE_RISE_MM.max(2.0 * tol);
+    let mut profile: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); BINS]; 4];
+    for b in points {
+        let dz = b.z - geo.top_z;
+        let d = -geo.outside(b);
+        if !((-2.0 * tol..=up).contains(&dz) && (0.0..LEDGE_REACH_MM).contains(&d)) {
+            continue;
+        }
+        profile[nearest_side(b, geo)][d as usize].push(dz);
+    }
+    let w = LEDGE_WINDOW_MM;
+    let pooled = |bins: &[Vec<f64>]| -> Option<f64> {
+        let mut all: Vec<f64> = bins.iter().flatten().copied().collect();
+        (all.len() >= w * LEDGE_BIN_MIN).then(|| median_of(&mut all))
+    };
+    let mut seen = 0usize;
+    let mut rises = Vec::new();
+    let mut inset_mm = [None; 4];
+    for (side, bins) in profile.iter().enumerate() {
+        let Some(z0) = pooled(&bins[..w]) else {
+            continue;
+        };
+        seen += 1;
+        // The first window inward that steps up, with points all the way from the outline (a
+        // flange runs on to the rim; past a gap, beyond the rim's inner edge, lie the bin's
+        // contents), and the run of windows that stay up.
+        let up_at = |k: usize| pooled(&bins[k..k + w]).filter(|m| m - z0 >= LEVEL_GAP_MM);
+        let mut step = None;
+        let mut missing = 0usize;
+        for k in w..=BINS - w {
+            match pooled(&bins[k..k + w]) {
+                None => {
+                    missing += 1;
+                    if missing > LEDGE_GAP_MM {
+                        break;
+                    }
+                }
+                Some(m) if m - z0 >= LEVEL_GAP_MM => {
+                    step = Some(k);
+                    break;
+                }
+                Some(_) => missing = 0,
+            }
+        }
+        let Some(k) = step else {
+            continue;
+        };
+        // The rim's face holds points as densely as the flange (per mm across the side, at
+        // least `LEDGE_DENSITY` of the outer strip's): a few stray points above a tilted
+        // pose's outline are no face. It runs on while windows stay up and dense.
+        let per_mm = |b: &[Vec<f64>]| b.iter().map(Vec::len).sum::<usize>() as f64 / b.len() as f64;
+        let dense = LEDGE_DENSITY * per_mm(&bins[..w]);
+        let face = |k: usize| up_at(k).is_some() && per_mm(&bins[k..k + w]) >= dense;
+        if !face(k) {
+            continue;
+        }
+        let mut end = k + w;
+        while end + w <= BINS && face(end) {
+            end += w;
+        }
+        // A face wider than a wall is the contents' top against the wall, not the rim's.
+        if end - k > LEDGE_FACE_MAX_MM {
+            continue;
+        }
+        let Some(rise) = pooled(&bins[k..end]).map(|m| m - z0) else {
+            continue;
+        };
+        // The flange's inner edge: the first bin from one window before the step whose median
+        // is over halfway up.
+        let edge = (k - w..end)
+            .find(|&j| {
+                let mut v = bins[j].clone();
+                v.len() >= LEDGE_BIN_MIN && median_of(&mut v) - z0 >= 0.5 * rise
+            })
+            .unwrap_or(k);
+        inset_mm[side] = Some(edge as f64);
+        rises.push(rise);
+    }
+    let stepped = rises.len();
+    if stepped < 2 || 2 * stepped < seen {
+        return None;
+    }
+    Some(Ledge {
+        rise_mm: median_of(&mut rises),
+        inset_mm,
+    })
+}
+
+/// [`ledge_step`] of a posed bin on a scan (camera-frame points, zeros missing).
+pub(crate) fn ledge_under(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    geo: &Geometry,
+    tol: f64,
+) -> Option<Ledge> {
+    let to_bin = ToBin::new(pose);
+    let up = LEDGE_RISE_MM.max(2.0 * tol);
+    let inside: Vec<Vector3<f64>> = points
+        .iter()
+        .filter(|p| is_valid(p))
+        .filter_map(|p| {
+            let dz = to_bin.z(p) - geo.top_z;
+            if dz < -2.0 * tol || dz > up {
+                return None;
+            }
+            let b = to_bin.apply(p);
+            let out = geo.outside(&b);
+            (out <= 0.0 && out > -LEDGE_REACH_MM).then_some(b)
+        })
+        .collect();
+    ledge_step(&inside, geo, tol)
+}
+
+/// `pose` moved onto the robust plane of the points on the ring of the outline `geo` (inside
+/// it, up to `cfg.ring_inner_mm`) between `lo` and `hi` mm above its top: a fit on a flange,
+/// shrunk to the rim's outline, moved onto the rim's face (the face's own plane: a fit tilted
+/// between flange and rim is level with neither). `None` with fewer than `cfg.min_points`.
+pub(crate) fn onto_face(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    geo: &Geometry,
+    lo: f64,
+    hi: f64,
+    cfg: &RefineConfig,
+) -> Option<Pose> {
+    let to_bin = ToBin::new(pose);
+    let ring: Vec<Vector3<f64>> = points
+        .iter()
+        .filter(|p| is_valid(p))
+        .filter_map(|p| {
+            let dz = to_bin.z(p) - geo.top_z;
+            if !(lo..=hi).contains(&dz) {
+                return None;
+            }
+            let b = to_bin.apply(p);
+            let out = geo.outside(&b);
+            (out <= 0.0 && out >= -cfg.ring_inner_mm).then_some(b)
+        })
+        .collect();
+    if ring.len() < cfg.min_points.max(3) {
+        return None;
+    }
+    let start = PlaneZ {
+        a: 0.0,
+        b: 0.0,
+        c: geo.top_z + 0.5 * (lo + hi),
+    };
+    let plane = irls_plane(
+        &ring,
+        start,
+        (0.5 * (hi - lo)).max(cfg.plane_tolerance_mm),
+        4,
+    );
+    let plane = irls_plane(&ring, plane, cfg.plane_tolerance_mm, 3);
+    Some(apply_plane(pose, &plane, geo))
 }
 
 /// The first plane search scores a plane by the outline's sectors its inliers hold, less
@@ -1097,6 +1327,21 @@ pub fn score_pose(
 }
 
 fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfig) -> FitQuality {
+    score_geo_with(points, pose, geo, cfg, false)
+}
+
+/// [`score_geo`] that, with `ledge`, also counts the rim's face a step up inside the outline
+/// ([`ledge_step`]) against a pose on a flange: for comparing a fit on a flange with its
+/// refinement off it ([`crate::topsize`]). Left out of every other score: a flange pose's score
+/// lowered in the measurement's rounds took their fits elsewhere (a flange twin's view,
+/// 349 x 260 mm measured right before, ended 331 x 241 mm).
+pub(crate) fn score_geo_with(
+    points: &[[f32; 3]],
+    pose: &Pose,
+    geo: &Geometry,
+    cfg: &RefineConfig,
+    ledge: bool,
+) -> FitQuality {
     let tol = cfg.plane_tolerance_mm;
     let to_bin = ToBin::new(pose);
     let (mut rim, mut walls, mut above, mut sum_z2) = (0usize, 0usize, 0usize, 0.0);
@@ -1107,10 +1352,16 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
     let mut beyond = [(0usize, 0usize); 4];
     // Points beyond the sides within the plane band: their side and height.
     let mut at_rim_height: Vec<(usize, f64)> = Vec::new();
+    // Points inside the outline for `ledge_step`.
+    let mut inside: Vec<Vector3<f64>> = Vec::new();
+    let ledge_up = LEDGE_RISE_MM.max(2.0 * tol);
     for p in points {
         let b = to_bin.apply(p);
         let dz = b.z - geo.top_z;
         let out = geo.outside(&b);
+        if ledge && out <= 0.0 && out > -LEDGE_REACH_MM && dz >= -2.0 * tol && dz <= ledge_up {
+            inside.push(b);
+        }
         if (EDGE_DROP_NEAR_MM..=EDGE_DROP_FAR_MM).contains(&out) && dz <= tol {
             let side = if b.x.abs() - geo.half_l >= b.y.abs() - geo.half_w {
                 usize::from(b.x < 0.0)
@@ -1163,9 +1414,26 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
             beyond[side].0 += 1;
         }
     }
+    // A pose on a flange or ledge, the rim's face a step up farther inside (`ledge_step`):
+    // the points on the rim's face contradict the pose.
+    let ledge = if ledge {
+        ledge_step(&inside, geo, tol)
+    } else {
+        None
+    };
+    if let Some(l) = &ledge {
+        above += inside
+            .iter()
+            .filter(|b| {
+                geo.outside(b) < -cfg.ring_inner_mm
+                    && b.z - geo.top_z >= 0.5 * l.rise_mm
+                    && l.holds(b, geo)
+            })
+            .count();
+    }
     // A pose on a flange as wide as the ring, its outline the flange's: the rim's top face,
     // the topmost level around the outline, lies above it farther inside, and contradicts it.
-    let (face_lo, face_hi) = if inner.len() >= (cfg.min_points / 4).max(1) {
+    let (face_lo, face_hi) = if ledge.is_none() && inner.len() >= (cfg.min_points / 4).max(1) {
         let wide_pts: Vec<Vector3<f64>> = ring.iter().chain(&inner).map(|r| r.0).collect();
         let wide_dz: Vec<f64> = ring.iter().chain(&inner).map(|r| r.1).collect();
         topmost_face_band(&wide_pts, &wide_dz, geo, tol)
@@ -1179,7 +1447,9 @@ fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfi
             .count();
     }
     for (b, dz) in ring {
-        if dz >= lo && dz <= hi {
+        if dz >= lo && ledge.as_ref().is_some_and(|l| l.holds(&b, geo)) {
+            above += 1;
+        } else if dz >= lo && dz <= hi {
             rim += 1;
             sum_z2 += dz * dz;
             top.push(b);
@@ -1705,5 +1975,103 @@ mod tests {
         }
         // A huge tolerance: a bounded histogram, the face still one level.
         assert_eq!(levels(&dz, 1e12).len(), 1);
+    }
+
+    /// Points over the sides' inward distances `d0..d1` (mm inside the outline of `geo`) at
+    /// height `z`, 1 per mm across and 2 mm along, with uniform noise of standard deviation
+    /// `sigma` on the height.
+    fn strip(
+        geo: &Geometry,
+        d0: f64,
+        d1: f64,
+        z: f64,
+        sigma: f64,
+        rng: &mut SplitMix,
+    ) -> Vec<Vector3<f64>> {
+        let mut out = Vec::new();
+        let half = 3f64.sqrt() * sigma;
+        let mut noisy = |x: f64, y: f64| {
+            let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+            Vector3::new(x, y, z + half * (2.0 * u - 1.0))
+        };
+        let mut d = d0 + 0.5;
+        while d < d1 {
+            let (hl, hw) = (geo.half_l - d, geo.half_w - d);
+            let mut t = -hw;
+            while t < hw {
+                out.push(noisy(hl, t));
+                out.push(noisy(-hl, t));
+                t += 2.0;
+            }
+            let mut t = -hl;
+            while t < hl {
+                out.push(noisy(t, hw));
+                out.push(noisy(t, -hw));
+                t += 2.0;
+            }
+            d += 1.0;
+        }
+        out
+    }
+
+    /// A pose on a 14 mm flange, the 5 mm rim 6 mm above it, under 2.5 mm of noise: one level
+    /// to the heights' histogram, a step of the profile.
+    fn flange_and_rim(rng: &mut SplitMix) -> Vec<Vector3<f64>> {
+        let geo = geo();
+        let g = |z: f64| geo.top_z + z;
+        let mut pts = strip(&geo, 0.0, 14.0, g(0.0), 2.5, rng);
+        pts.extend(strip(&geo, 14.0, 19.0, g(6.0), 2.5, rng));
+        // The inner wall below the rim.
+        for k in 0..30 {
+            pts.extend(strip(&geo, 19.0, 20.0, g(6.0 - k as f64), 0.5, rng));
+        }
+        pts
+    }
+
+    #[test]
+    fn a_noisy_rim_a_step_above_the_flange_is_a_ledge() {
+        let geo = geo();
+        let mut rng = SplitMix(7);
+        let pts = flange_and_rim(&mut rng);
+        let ring: Vec<f64> = pts
+            .iter()
+            .filter(|p| geo.outside(p) >= -15.0)
+            .map(|p| p.z - geo.top_z)
+            .filter(|z| z.abs() <= 10.0)
+            .collect();
+        assert!(levels(&ring, 5.0).len() <= 1, "{:?}", levels(&ring, 5.0));
+        let ledge = ledge_step(&pts, &geo, 5.0).expect("a ledge");
+        assert!((ledge.rise_mm - 6.0).abs() < 1.5, "{ledge:?}");
+        for a in ledge.inset_mm {
+            assert!(a.is_some_and(|a| (a - 14.0).abs() <= 2.0), "{ledge:?}");
+        }
+        let on_rim = Vector3::new(geo.half_l - 16.0, 0.0, geo.top_z + 6.0);
+        let on_flange = Vector3::new(geo.half_l - 5.0, 0.0, geo.top_z);
+        assert!(ledge.holds(&on_rim, &geo) && !ledge.holds(&on_flange, &geo));
+    }
+
+    #[test]
+    fn a_pose_on_the_rim_or_contents_past_a_gap_are_no_ledge() {
+        let geo = geo();
+        let mut rng = SplitMix(7);
+        // The same bin posed on its rim: the outline 14 mm in, 6 mm up.
+        let on_rim = Geometry {
+            half_l: geo.half_l - 14.0,
+            half_w: geo.half_w - 14.0,
+            top_z: geo.top_z + 6.0,
+            ..geo
+        };
+        let mut pts = flange_and_rim(&mut rng);
+        assert_eq!(ledge_step(&pts, &on_rim, 5.0), None);
+        // Contents 8 mm above the rim along all sides, 10 mm past its inner edge.
+        pts.extend(strip(&geo, 29.0, 40.0, geo.top_z + 14.0, 1.0, &mut rng));
+        assert_eq!(ledge_step(&pts, &on_rim, 5.0), None);
+        // Without the rim's points on two sides (out of view), the other two still step up.
+        let two: Vec<Vector3<f64>> = flange_and_rim(&mut rng)
+            .into_iter()
+            .filter(|p| p.x > -geo.half_l + 40.0 && p.y > -geo.half_w + 40.0)
+            .collect();
+        let ledge = ledge_step(&two, &geo, 5.0).expect("a ledge on two sides");
+        assert_eq!(ledge.inset_mm.iter().flatten().count(), 2, "{ledge:?}");
     }
 }

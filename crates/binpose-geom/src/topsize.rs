@@ -26,6 +26,20 @@
 //! the first one when it measured more axes or, both axes measured on both, scores higher
 //! (the shrunk one only with both axes measured).
 //!
+//! When the final fit sits on a flange or ledge below the rim ([`take_off_ledge`]; the rim's face a
+//! step up inside the posed outline, seen in the heights' profile across each side:
+//! `refine::ledge_step`), it is refined again from the rim's face: the top shrunk to the step side
+//! by side (a side without a step keeps its place) and, as a second hypothesis, by the sides'
+//! median step on every side, each moved onto the robust plane of the face's points and refined
+//! without the search of weak fits, and each also measured again from there (the rounds above,
+//! taken with both axes measured: a fit on the flange can sit on it along some sides and between
+//! flange and rim along others, and its step is misread there). The best of these that is not weak
+//! and has no step left under it replaces the fit when it scores at least [`LEDGE_SCORE_RATIO`] of
+//! the fit on the flange scored with the rim's face above it counted against it. A weak fit is left
+//! alone. Under a sensor's noise a flange a few mm below the rim is no level of its own to the
+//! heights' histogram, joins the rim's run in the measurement, and the rounds measure the flange's
+//! outline again; across a side, medians of many points still see the step.
+//!
 //! An axis is measured only when both of its sides are seen: a side whose edge samples touch
 //! the image's frame (the frame cuts the rim there, see the `image_width` argument) or with
 //! too few samples is not measured, and [`TopSizeEstimate::measured`] says so. With one side
@@ -39,8 +53,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::paper::top_k_by_score;
 use crate::refine::{
-    fit_side_line, is_valid, refine_pose, subsample, topmost_face_band, Geometry, RefineConfig,
-    Refinement, SideBins, ToBin,
+    fit_side_line, is_valid, ledge_under, onto_face, refine_pose, score_geo_with, subsample,
+    topmost_face_band, Geometry, Ledge, RefineConfig, Refinement, SideBins, ToBin,
 };
 use crate::{BinDimensions, GeomError, Pose, Segment3};
 
@@ -63,6 +77,11 @@ const MEASURE_MAX_POINTS: usize = 200_000;
 /// The second guess of a weak measurement, as a fraction of the first (chosen on the
 /// validation split: 0.9 and 0.95 alike, 0.85 worse).
 pub const SHRUNK_GUESS: f64 = 0.9;
+
+/// A fit off a ledge ([`take_off_ledge`]) replaces the fit on it when it scores at least this
+/// share of the other's score, the other scored with the rim's face above it counted against
+/// it (set once, before the validation runs, and not tuned).
+pub const LEDGE_SCORE_RATIO: f64 = 0.9;
 
 /// Measure-and-refine rounds at most.
 const ROUNDS: usize = 4;
@@ -92,6 +111,21 @@ pub struct FreeSizeRefinement {
     pub top: TopSizeEstimate,
     /// The bin with the estimated top and the given height.
     pub bin: BinDimensions,
+}
+
+impl FreeSizeRefinement {
+    /// The result of a fit, its bin and its measured axes.
+    fn of((refinement, bin, measured): Round) -> Self {
+        Self {
+            refinement,
+            top: TopSizeEstimate {
+                length_mm: bin.length_mm,
+                width_mm: bin.width_mm,
+                measured,
+            },
+            bin,
+        }
+    }
 }
 
 /// A first guess of the top's `[length, width]` (mm) from a pose and the segments it came
@@ -395,6 +429,97 @@ fn measure_rounds(
     Ok(best.unwrap_or((r, bin, [false; 2])))
 }
 
+/// The refinement of the free-size fit `free`, on a flange or ledge (`ledge` under it), from
+/// the rim's face (the module docs, [`take_off_ledge`]): `cfg` refines (no search), `weak`
+/// judges a result weak, `m` holds the measurement's samples, the coarse points and the final
+/// refinement's configuration. The fit, its bin and its measured axes; `None` when no
+/// hypothesis is taken.
+///
+/// The measurement's rounds cannot leave such a flange themselves: under a sensor's noise its
+/// points reach the rim's height band and join the rim's run, and the top measures the
+/// flange's outline again.
+fn off_the_ledge(
+    points: &[[f32; 3]],
+    free: &FreeSizeRefinement,
+    cfg: &RefineConfig,
+    weak: &RefineConfig,
+    ledge: &Ledge,
+    m: (&[Sample], &[[f32; 3]], &RefineConfig),
+) -> Option<Round> {
+    let (r, bin, measured) = (&free.refinement, &free.bin, free.top.measured);
+    let geo = Geometry::new(bin).ok()?;
+    let mut known: Vec<f64> = ledge.inset_mm.iter().flatten().copied().collect();
+    if known.is_empty() {
+        return None;
+    }
+    known.sort_by(f64::total_cmp);
+    let median = 0.5 * (known[(known.len() - 1) / 2] + known[known.len() / 2]);
+    let each = ledge.inset_mm.map(|a| a.unwrap_or(0.0));
+    let from = |a: [f64; 4]| -> Option<Round> {
+        let half = [
+            geo.half_l - 0.5 * (a[0] + a[1]),
+            geo.half_w - 0.5 * (a[2] + a[3]),
+        ];
+        if 2.0 * half[0].min(half[1]) < MIN_TOP_SIDE_MM {
+            return None;
+        }
+        let shift = Vector3::new(0.5 * (a[1] - a[0]), 0.5 * (a[3] - a[2]), 0.0);
+        let pose = Pose::new(
+            r.pose.rotation,
+            r.pose.translation_mm + r.pose.rotation * shift,
+        );
+        let (pose, half, measured) = if half[1] > half[0] {
+            (
+                pose.quarter_turned(),
+                [half[1], half[0]],
+                [measured[1], measured[0]],
+            )
+        } else {
+            (pose, half, measured)
+        };
+        let bin = BinDimensions::new(2.0 * half[0], 2.0 * half[1], bin.height_mm).ok()?;
+        // Onto the rim's face: its own plane, or the fit raised by the step.
+        let inner = Geometry::new(&bin).ok()?;
+        let tol = cfg.plane_tolerance_mm;
+        let up = 0.5 * ledge.rise_mm;
+        let pose = onto_face(points, &pose, &inner, up, ledge.rise_mm + 2.0 * tol, cfg)
+            .unwrap_or_else(|| {
+                Pose::new(
+                    pose.rotation,
+                    pose.translation_mm + pose.rotation * Vector3::new(0.0, 0.0, ledge.rise_mm),
+                )
+            });
+        let r2 = refine_pose(points, &pose, &bin, cfg).ok()?;
+        // And the top measured again from the rim (a side without a step may have been
+        // misplaced: the fit on the flange can sit on the flange along some sides and
+        // between flange and rim along others), taken with both axes measured.
+        let again = measure_rounds(m.0, m.1, r2, &bin, cfg)
+            .ok()
+            .filter(|t| t.2 == [true, true])
+            .and_then(|(t, b, mm)| Some((refine_pose(points, &t.pose, &b, m.2).ok()?, b, mm)));
+        let taken = |(r2, bin, mm): Round| {
+            let geo2 = Geometry::new(&bin).ok()?;
+            let off = ledge_under(points, &r2.pose, &geo2, cfg.plane_tolerance_mm).is_none();
+            (off && !weak.is_weak(&r2.fit)).then_some((r2, bin, mm))
+        };
+        [taken((r2, bin, measured)), again.and_then(taken)]
+            .into_iter()
+            .flatten()
+            .max_by(|a, b| a.0.fit.score.total_cmp(&b.0.fit.score))
+    };
+    let mut found = from(each);
+    if each != [median; 4] {
+        if let Some(t) = from([median; 4]) {
+            if found.as_ref().is_none_or(|f| t.0.fit.score > f.0.fit.score) {
+                found = Some(t);
+            }
+        }
+    }
+    // The fit on the flange, scored with the rim's face above it counted against it.
+    let on_ledge = score_geo_with(points, &r.pose, &geo, cfg, true);
+    found.filter(|f| f.0.fit.score >= LEDGE_SCORE_RATIO * on_ledge.score)
+}
+
 /// Refines a pose and the bin's top size together (see the module docs): `guess` is the bin
 /// with the height the user gave and a guessed top (length along the start's x axis);
 /// `image_width` is the scan's width when `points` is a row-major structured cloud (0 if not),
@@ -427,11 +552,16 @@ pub struct FreeSizeOptions {
     /// weak (see the module docs). A caller with several starts can leave them to the case
     /// where the best of its starts is weak.
     pub retry_weak: bool,
+    /// End with [`take_off_ledge`]: a fit on a flange below the rim taken onto the rim.
+    pub off_ledge: bool,
 }
 
 impl Default for FreeSizeOptions {
     fn default() -> Self {
-        Self { retry_weak: true }
+        Self {
+            retry_weak: true,
+            off_ledge: true,
+        }
     }
 }
 
@@ -520,13 +650,52 @@ pub fn refine_pose_free_size_with(
     }
     let (r, bin, measured) = best;
     let r = refine_pose(&fine, &r.pose, &bin, &final_cfg)?;
-    Ok(FreeSizeRefinement {
-        refinement: r,
-        top: TopSizeEstimate {
-            length_mm: bin.length_mm,
-            width_mm: bin.width_mm,
-            measured,
-        },
-        bin,
+    let free = FreeSizeRefinement::of((r, bin, measured));
+    Ok(if opts.off_ledge {
+        take_off_ledge(points, image_width, &free, cfg).unwrap_or(free)
+    } else {
+        free
     })
+}
+
+/// When the free-size fit `free` sits on a flange or ledge below the rim (the rim's face a
+/// step up inside its outline, see the module docs), its refinement from the rim's face; `None`
+/// when it does not, when the fit is weak, or when no refinement from the face is taken.
+/// [`refine_pose_free_size`] ends with it; a caller that compares the fits of several starts
+/// can run those without it ([`FreeSizeOptions::off_ledge`]) and apply it to the best.
+///
+/// A weak fit is left alone (to a caller's other starts): taken off a ledge it was no longer
+/// weak, and on a flange twin's view the result measured 393 x 291 mm where the scan starts
+/// of `binpose predict` found the bin, 400 x 300 mm.
+pub fn take_off_ledge(
+    points: &[[f32; 3]],
+    image_width: usize,
+    free: &FreeSizeRefinement,
+    cfg: &RefineConfig,
+) -> Option<FreeSizeRefinement> {
+    if cfg.is_weak(&free.refinement.fit) {
+        return None;
+    }
+    let fine = subsample(points, cfg.fine_max_points);
+    let geo = Geometry::new(&free.bin).ok()?;
+    let ledge = ledge_under(&fine, &free.refinement.pose, &geo, cfg.plane_tolerance_mm)?;
+    let measured_cfg = RefineConfig {
+        square_ratio: 0.0,
+        ..cfg.without_search()
+    };
+    let final_cfg = RefineConfig {
+        polish_start: true,
+        ..measured_cfg.clone()
+    };
+    let pts = measurement_points(points, image_width);
+    let coarse = subsample(points, cfg.max_points);
+    off_the_ledge(
+        &fine,
+        free,
+        &measured_cfg,
+        cfg,
+        &ledge,
+        (&pts, &coarse, &final_cfg),
+    )
+    .map(FreeSizeRefinement::of)
 }

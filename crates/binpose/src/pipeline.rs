@@ -9,7 +9,9 @@ use bin_cloud::{Normalization, StructuredCloud};
 use binpose_classic::{rim_rectangles, ClassicConfig};
 use binpose_geom::refine::{fit_points, refine_pose, score_pose, FitQuality, RefineConfig};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
-use binpose_geom::topsize::{refine_pose_free_size_with, top_guess_from_segments, FreeSizeOptions};
+use binpose_geom::topsize::{
+    refine_pose_free_size_with, take_off_ledge, top_guess_from_segments, FreeSizeOptions,
+};
 use binpose_geom::BinDimensions;
 use binpose_geom::{pose_from_segments, Pose, Segment3};
 use candle_core::{Device, Tensor};
@@ -1414,12 +1416,20 @@ fn refine_free_size(
     // of a weak fit first; only when the best of them is weak, every start with them (on
     // validation, height only: 0.15 cm / 0.06 deg with the retries per start, 0.16 / 0.09
     // this way, and a 2064 x 1544 scan whose paper start is weak 0.1 s faster).
-    let opts = |retry_weak| FreeSizeOptions { retry_weak };
+    // The best of the starts is taken off a flange it sits on after the ranking: a fit moved
+    // from a flange onto a noisy rim's narrow face scores lower than it did on the flange, and
+    // on the dark validation twin such a fit, the bin's, then lost to another start's 61 cm
+    // off.
+    let opts = |retry_weak| FreeSizeOptions {
+        retry_weak,
+        off_ledge: false,
+    };
     let best = best_free_size(cloud, from, top_given, cfg, &opts(false));
-    match &best {
-        Ok(b) if !cfg.is_weak(&b.refinement.fit) => best,
+    let best = match best {
+        Ok(b) if !cfg.is_weak(&b.refinement.fit) => Ok(b),
         _ => best_free_size(cloud, from, top_given, cfg, &opts(true)),
-    }
+    }?;
+    Ok(take_off_ledge(cloud.points(), cloud.width(), &best, cfg).unwrap_or(best))
 }
 
 /// The best free-size refinement of `from`'s starts by [`FitRank`] (with `top_given`, every

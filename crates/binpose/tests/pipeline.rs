@@ -656,7 +656,7 @@ fn height_only_poses_rest_on_the_support_not_in_it() {
         ..Default::default()
     };
     let grid = bin_synth::render::PixelGrid::full(&cfg.intrinsics);
-    let (mut tried, mut lifted) = (0usize, 0usize);
+    let mut tried = 0usize;
     for i in 0..200u64 {
         let scene = sample_scene(&cfg, 41_000 + i, 11, None);
         let Some(f) = scene.bin.flange.filter(|f| f.drop_mm >= 6.0) else {
@@ -700,15 +700,15 @@ fn height_only_poses_rest_on_the_support_not_in_it() {
             "scene {i}: support {:?}",
             e.support_mm
         );
-        lifted += usize::from(e.note.as_deref().is_some_and(|n| n.contains("lifted")));
         tried += 1;
         if tried == 4 {
             break;
         }
     }
     assert_eq!(tried, 4);
-    // (Some start near the rim from the segments' outline may find the rim at once.)
-    assert!(lifted >= 1, "no pose was lifted out of the support");
+    // (Before the free-size fit looked for the rim's face a step up inside a flange's outline,
+    // `topsize`'s ledge step, at least one of these four fits sat on the flange and was lifted
+    // out of the support; the ledge step now takes them onto the rim first.)
 }
 
 /// A bin height given 25 mm too large: the refined pose finds the rim, but its bottom lies
