@@ -774,28 +774,15 @@ pub(crate) fn ledge_step(points: &[Vector3<f64>], geo: &Geometry, tol: f64) -> O
     })
 }
 
-/// [`ledge_step`] of a posed bin on a scan (camera-frame points, zeros missing).
+/// [`ledge_step`] of a posed bin on valid camera-frame points (as [`subsample`] keeps).
 pub(crate) fn ledge_under(
     points: &[[f32; 3]],
     pose: &Pose,
     geo: &Geometry,
     tol: f64,
 ) -> Option<Ledge> {
-    let to_bin = ToBin::new(pose);
     let up = LEDGE_RISE_MM.max(2.0 * tol);
-    let inside: Vec<Vector3<f64>> = points
-        .iter()
-        .filter(|p| is_valid(p))
-        .filter_map(|p| {
-            let dz = to_bin.z(p) - geo.top_z;
-            if dz < -2.0 * tol || dz > up {
-                return None;
-            }
-            let b = to_bin.apply(p);
-            let out = geo.outside(&b);
-            (out <= 0.0 && out > -LEDGE_REACH_MM).then_some(b)
-        })
-        .collect();
+    let inside = band_points(points, pose, geo, 0.0, 2.0 * tol, up, LEDGE_REACH_MM);
     ledge_step(&inside, geo, tol)
 }
 
@@ -803,6 +790,7 @@ pub(crate) fn ledge_under(
 /// it, up to `cfg.ring_inner_mm`) between `lo` and `hi` mm above its top: a fit on a flange,
 /// shrunk to the rim's outline, moved onto the rim's face (the face's own plane: a fit tilted
 /// between flange and rim is level with neither). `None` with fewer than `cfg.min_points`.
+/// `points`: valid camera-frame points (as [`subsample`] keeps).
 pub(crate) fn onto_face(
     points: &[[f32; 3]],
     pose: &Pose,
@@ -811,20 +799,7 @@ pub(crate) fn onto_face(
     hi: f64,
     cfg: &RefineConfig,
 ) -> Option<Pose> {
-    let to_bin = ToBin::new(pose);
-    let ring: Vec<Vector3<f64>> = points
-        .iter()
-        .filter(|p| is_valid(p))
-        .filter_map(|p| {
-            let dz = to_bin.z(p) - geo.top_z;
-            if !(lo..=hi).contains(&dz) {
-                return None;
-            }
-            let b = to_bin.apply(p);
-            let out = geo.outside(&b);
-            (out <= 0.0 && out >= -cfg.ring_inner_mm).then_some(b)
-        })
-        .collect();
+    let ring = band_points(points, pose, geo, 0.0, -lo, hi, cfg.ring_inner_mm);
     if ring.len() < cfg.min_points.max(3) {
         return None;
     }
@@ -1363,11 +1338,7 @@ pub(crate) fn score_geo_with(
             inside.push(b);
         }
         if (EDGE_DROP_NEAR_MM..=EDGE_DROP_FAR_MM).contains(&out) && dz <= tol {
-            let side = if b.x.abs() - geo.half_l >= b.y.abs() - geo.half_w {
-                usize::from(b.x < 0.0)
-            } else {
-                2 + usize::from(b.y < 0.0)
-            };
+            let side = nearest_side(&b, geo);
             beyond[side].1 += 1;
             if dz >= -tol {
                 at_rim_height.push((side, dz));

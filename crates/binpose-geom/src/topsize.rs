@@ -429,11 +429,11 @@ fn measure_rounds(
     Ok(best.unwrap_or((r, bin, [false; 2])))
 }
 
-/// The refinement of the free-size fit `free`, on a flange or ledge (`ledge` under it), from
-/// the rim's face (the module docs, [`take_off_ledge`]): `cfg` refines (no search), `weak`
-/// judges a result weak, `m` holds the measurement's samples, the coarse points and the final
-/// refinement's configuration. The fit, its bin and its measured axes; `None` when no
-/// hypothesis is taken.
+/// The refinement of the free-size fit `free` of `fine` (its points), on a flange or ledge
+/// (`ledge` under it), from the rim's face (the module docs, [`take_off_ledge`]); `m` holds
+/// the measurement's samples and the coarse points. `cfg` judges a result weak; the
+/// refinements run as the measured rounds' ([`measured_configs`]). `None` when no hypothesis
+/// is taken.
 ///
 /// The measurement's rounds cannot leave such a flange themselves: under a sensor's noise its
 /// points reach the rim's height band and join the rim's run, and the top measures the
@@ -441,11 +441,11 @@ fn measure_rounds(
 fn off_the_ledge(
     points: &[[f32; 3]],
     free: &FreeSizeRefinement,
-    cfg: &RefineConfig,
     weak: &RefineConfig,
     ledge: &Ledge,
-    m: (&[Sample], &[[f32; 3]], &RefineConfig),
-) -> Option<Round> {
+    m: (&[Sample], &[[f32; 3]]),
+) -> Option<FreeSizeRefinement> {
+    let (cfg, last) = &measured_configs(weak);
     let (r, bin, measured) = (&free.refinement, &free.bin, free.top.measured);
     let geo = Geometry::new(bin).ok()?;
     let mut known: Vec<f64> = ledge.inset_mm.iter().flatten().copied().collect();
@@ -496,7 +496,7 @@ fn off_the_ledge(
         let again = measure_rounds(m.0, m.1, r2, &bin, cfg)
             .ok()
             .filter(|t| t.2 == [true, true])
-            .and_then(|(t, b, mm)| Some((refine_pose(points, &t.pose, &b, m.2).ok()?, b, mm)));
+            .and_then(|(t, b, mm)| Some((refine_pose(points, &t.pose, &b, last).ok()?, b, mm)));
         let taken = |(r2, bin, mm): Round| {
             let geo2 = Geometry::new(&bin).ok()?;
             let off = ledge_under(points, &r2.pose, &geo2, cfg.plane_tolerance_mm).is_none();
@@ -517,7 +517,9 @@ fn off_the_ledge(
     }
     // The fit on the flange, scored with the rim's face above it counted against it.
     let on_ledge = score_geo_with(points, &r.pose, &geo, cfg, true);
-    found.filter(|f| f.0.fit.score >= LEDGE_SCORE_RATIO * on_ledge.score)
+    found
+        .filter(|f| f.0.fit.score >= LEDGE_SCORE_RATIO * on_ledge.score)
+        .map(FreeSizeRefinement::of)
 }
 
 /// Refines a pose and the bin's top size together (see the module docs): `guess` is the bin
@@ -579,21 +581,7 @@ pub fn refine_pose_free_size_with(
     // search (hundreds of milliseconds) would chase the size error; the caller refines the
     // measured bin with the search afterwards when it needs it.
     let quick = cfg.without_search();
-    // Once a top is measured, its length lies along the pose's x by construction: the rounds'
-    // and the final refinements run without the quarter-turned hypothesis of a near-square
-    // top (it lays the measured length where the width was measured, and can win only by
-    // noise). The start, under the segments' guess, keeps it.
-    let measured_cfg = RefineConfig {
-        square_ratio: 0.0,
-        ..quick.clone()
-    };
-    // The final refinement's start is a round's fit on the coarse stride: its full-resolution
-    // refinement polishes it (see `RefineConfig::polish_start`; on the validation split this
-    // took the height-only rotation mean 0.027 -> 0.024 deg).
-    let final_cfg = RefineConfig {
-        polish_start: true,
-        ..measured_cfg.clone()
-    };
+    let (measured_cfg, final_cfg) = measured_configs(cfg);
     // The start is refined at full resolution (on a coarse stride, a weak start among
     // neighbours ended elsewhere); the rounds then refine on a coarse stride of the scan (the
     // measurement has its own, denser points; the pose between rounds only places the
@@ -651,11 +639,44 @@ pub fn refine_pose_free_size_with(
     let (r, bin, measured) = best;
     let r = refine_pose(&fine, &r.pose, &bin, &final_cfg)?;
     let free = FreeSizeRefinement::of((r, bin, measured));
-    Ok(if opts.off_ledge {
-        take_off_ledge(points, image_width, &free, cfg).unwrap_or(free)
-    } else {
-        free
-    })
+    let ledge = opts
+        .off_ledge
+        .then(|| ledge_of(&fine, &free, cfg))
+        .flatten();
+    Ok(ledge
+        .and_then(|l| off_the_ledge(&fine, &free, cfg, &l, (&pts, &coarse)))
+        .unwrap_or(free))
+}
+
+/// The configurations of the refinements once a top is measured: the rounds' (no search of
+/// weak fits) and the final one's, which polishes its start.
+fn measured_configs(cfg: &RefineConfig) -> (RefineConfig, RefineConfig) {
+    // Once a top is measured, its length lies along the pose's x by construction: the rounds'
+    // and the final refinements run without the quarter-turned hypothesis of a near-square
+    // top (it lays the measured length where the width was measured, and can win only by
+    // noise). The start, under the segments' guess, keeps it.
+    let measured = RefineConfig {
+        square_ratio: 0.0,
+        ..cfg.without_search()
+    };
+    // The final refinement's start is a round's fit on the coarse stride: its full-resolution
+    // refinement polishes it (see `RefineConfig::polish_start`; on the validation split this
+    // took the height-only rotation mean 0.027 -> 0.024 deg).
+    let last = RefineConfig {
+        polish_start: true,
+        ..measured.clone()
+    };
+    (measured, last)
+}
+
+/// The step under a free-size fit that is not weak ([`ledge_under`] on `fine`, the fit's
+/// points).
+fn ledge_of(fine: &[[f32; 3]], free: &FreeSizeRefinement, cfg: &RefineConfig) -> Option<Ledge> {
+    if cfg.is_weak(&free.refinement.fit) {
+        return None;
+    }
+    let geo = Geometry::new(&free.bin).ok()?;
+    ledge_under(fine, &free.refinement.pose, &geo, cfg.plane_tolerance_mm)
 }
 
 /// When the free-size fit `free` sits on a flange or ledge below the rim (the rim's face a
@@ -673,29 +694,10 @@ pub fn take_off_ledge(
     free: &FreeSizeRefinement,
     cfg: &RefineConfig,
 ) -> Option<FreeSizeRefinement> {
-    if cfg.is_weak(&free.refinement.fit) {
-        return None;
-    }
     let fine = subsample(points, cfg.fine_max_points);
-    let geo = Geometry::new(&free.bin).ok()?;
-    let ledge = ledge_under(&fine, &free.refinement.pose, &geo, cfg.plane_tolerance_mm)?;
-    let measured_cfg = RefineConfig {
-        square_ratio: 0.0,
-        ..cfg.without_search()
-    };
-    let final_cfg = RefineConfig {
-        polish_start: true,
-        ..measured_cfg.clone()
-    };
+    let ledge = ledge_of(&fine, free, cfg)?;
+    // (The measurement's samples and the coarse points only once a step is found.)
     let pts = measurement_points(points, image_width);
     let coarse = subsample(points, cfg.max_points);
-    off_the_ledge(
-        &fine,
-        free,
-        &measured_cfg,
-        cfg,
-        &ledge,
-        (&pts, &coarse, &final_cfg),
-    )
-    .map(FreeSizeRefinement::of)
+    off_the_ledge(&fine, free, cfg, &ledge, (&pts, &coarse))
 }
