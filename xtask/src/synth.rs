@@ -293,22 +293,27 @@ mod tests {
         assert_eq!(n, 2 * sets.len());
     }
 
-    /// View `view` of scene `scene` of a stress set's 15-scene validation twin (`xtask synth
-    /// --stress NAME --stress-val --val-scenes 15`), rendered in memory.
-    fn twin_view(stress: Stress, scene: usize, view: u32) -> bin_synth::SynthSample {
-        let mut config = SynthConfig::for_size(516, 386);
-        stress.apply(&mut config);
+    /// View `view` of validation scene `scene` of a dataset of `val_scenes` such scenes (20
+    /// views each) drawn with `config` from `seed` (`test_seed` for its test scenes), rendered
+    /// in memory as `xtask synth` writes it.
+    fn val_scene_view(
+        config: SynthConfig,
+        val_scenes: u32,
+        (seed, test_seed): (u64, u64),
+        scene: usize,
+        view: u32,
+    ) -> bin_synth::SynthSample {
         let spec = DatasetSpec {
             root: std::path::PathBuf::new(),
             train_scenes: 0,
-            val_scenes: 15,
+            val_scenes,
             test_scenes: 0,
             views_per_scene: 20,
-            seed: stress.val_seed(),
-            test_seed: Some(stress.seed()),
+            seed,
+            test_seed: Some(test_seed),
             config,
             previews: false,
-            exr_compression: ExrCompression::Zip16,
+            exr_compression: ExrCompression::Rle,
         };
         let planned = bin_synth::dataset::plan_scenes(&spec);
         assert_eq!(planned[scene].dir, format!("synth_val_{scene:04}"));
@@ -317,15 +322,44 @@ mod tests {
             .expect("the view renders")
     }
 
+    /// View `view` of scene `scene` of a stress set's 15-scene validation twin (`xtask synth
+    /// --stress NAME --stress-val --val-scenes 15`), rendered in memory.
+    fn twin_view(stress: Stress, scene: usize, view: u32) -> bin_synth::SynthSample {
+        let mut config = SynthConfig::for_size(516, 386);
+        stress.apply(&mut config);
+        val_scene_view(config, 15, (stress.val_seed(), stress.seed()), scene, view)
+    }
+
+    /// View `view` of scene `scene` of the default dataset's validation split rendered at
+    /// `size` (width, height; the intrinsics scaled from the sensor's as `xtask synth --size`
+    /// does: the same scenes and poses at every size).
+    fn val_view(size: (u32, u32), scene: usize, view: u32) -> bin_synth::SynthSample {
+        use crate::defaults;
+        assert_eq!(defaults::VIEWS, 20);
+        let config = SynthConfig::for_size(size.0, size.1);
+        let seeds = (defaults::SEED, defaults::TEST_SEED);
+        val_scene_view(config, defaults::VAL_SCENES, seeds, scene, view)
+    }
+
     /// The refined solver's pose on a rendered view with the height alone, from four segments
     /// (score 1 each), and its errors against the view's truth.
     fn solve_height_only(
         sample: &bin_synth::SynthSample,
         segments_mm: Vec<[f64; 6]>,
     ) -> (binpose::pipeline::Estimate, pose_metrics::PoseErrors) {
+        let scores = vec![1.0; segments_mm.len()];
+        solve_height_only_scored(sample, segments_mm, scores)
+    }
+
+    /// [`solve_height_only`] with the segments' scores.
+    fn solve_height_only_scored(
+        sample: &bin_synth::SynthSample,
+        segments_mm: Vec<[f64; 6]>,
+        scores: Vec<f64>,
+    ) -> (binpose::pipeline::Estimate, pose_metrics::PoseErrors) {
         use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
         let dets = Detections {
-            scores: vec![1.0; segments_mm.len()],
+            scores,
             segments_mm,
         };
         let [_, _, h] = sample.truth.bin_dims_mm;
@@ -399,25 +433,7 @@ mod tests {
     /// without the polish of `RefineConfig::polish_start` it was the result.
     #[test]
     fn the_height_only_fit_is_polished_at_full_resolution() {
-        use crate::defaults;
-        let spec = DatasetSpec {
-            root: std::path::PathBuf::new(),
-            train_scenes: 0,
-            val_scenes: defaults::VAL_SCENES,
-            test_scenes: defaults::TEST_SCENES,
-            views_per_scene: defaults::VIEWS,
-            seed: defaults::SEED,
-            test_seed: Some(defaults::TEST_SEED),
-            config: SynthConfig::for_size(defaults::SIZE.0, defaults::SIZE.1),
-            previews: false,
-            exr_compression: ExrCompression::Rle,
-        };
-        let planned = bin_synth::dataset::plan_scenes(&spec);
-        let scene = &planned[4];
-        assert_eq!(scene.dir, "synth_val_0004");
-        let sample = bin_synth::dataset::render_planned(&spec, scene, 9)
-            .unwrap()
-            .expect("the view renders");
+        let sample = val_view(crate::defaults::SIZE, 4, 9);
         let segments_mm = vec![
             [101.175, -22.544, 1603.444, -39.431, 172.609, 1670.760],
             [106.406, -25.119, 1608.535, -172.353, -189.861, 1490.185],
@@ -504,5 +520,28 @@ mod tests {
         ];
         let (e, err) = solve_height_only(&sample, segments_mm);
         assert_close(&e, &err, 0.2, Some(([710.3, 349.9], 4.0)));
+    }
+
+    /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow
+    /// 587 x 463 mm bin two metres away, its thin rim a few pixels wide, and the shipped
+    /// network's four segments on that view. A plane step of the refinement under the
+    /// segments' guessed top (25 mm short on each side) kept 12 points within its tolerance,
+    /// all along one side and 0.3 mm apart across it; fitted freely they turned the plane by
+    /// 85 degrees, and the fit ended on the bin's inner floor, 9.4 cm below the rim. Such
+    /// points no longer move the plane (`MIN_PLANE_SPREAD_MM` in `refine`).
+    #[test]
+    fn a_thin_rim_far_away_at_another_resolution_is_the_top() {
+        let sample = val_view((1280, 1024), 1, 3);
+        let segments_mm = vec![
+            [29.625, 211.315, 1692.977, -315.954, 33.466, 1757.061],
+            [286.319, -231.849, 1860.949, 35.181, 215.567, 1698.102],
+            [-69.371, -413.931, 1901.320, -316.612, 33.410, 1744.820],
+            [280.452, -236.123, 1855.246, -61.799, -419.180, 1906.452],
+        ];
+        // (The network's scores as it gave them: with four equal scores the solvers take
+        // other starts, which found the rim.)
+        let scores = vec![1.0, 0.99999994, 0.99999976, 0.99999934];
+        let (e, err) = solve_height_only_scored(&sample, segments_mm, scores);
+        assert_close(&e, &err, 0.1, Some(([587.5, 463.4], 4.0)));
     }
 }

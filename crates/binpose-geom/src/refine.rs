@@ -8,7 +8,8 @@
 //!    within a height band of the rim) vote for the rim's plane: RANSAC (normals within
 //!    [`RefineConfig::max_tilt_deg`] of the start's z axis; among well-supported planes the
 //!    highest one, so the floor, a pallet or the bin's own floor never wins), then a Tukey IRLS
-//!    refit. This fixes the two tilt angles and the height.
+//!    refit. This fixes the two tilt angles and the height (a refit whose inliers lie along one
+//!    side only, which cannot fix the tilt, keeps the plane: `MIN_PLANE_SPREAD_MM`).
 //! 2. **Rectangle in the plane.** Points on the top face (within the plane band) are assigned to
 //!    the nearest side of the rectangle (corners left out: they may be rounded); along each side,
 //!    in bins of [`RefineConfig::side_bin_mm`], the outermost point marks the rim's outer edge. A
@@ -107,6 +108,11 @@ pub struct RefineConfig {
     /// only when it scores higher.
     #[serde(default)]
     pub polish_start: bool,
+    /// Whether the result replaces the start even when it scores no higher: for a start under
+    /// a top that is only a guess (the free-size fit's first refinement), whose score says
+    /// little about where the bin is. `false` (the default): see [`Self::polish_start`].
+    #[serde(default)]
+    pub keep_result: bool,
 }
 
 impl Default for RefineConfig {
@@ -133,6 +139,7 @@ impl Default for RefineConfig {
             score_sigma_mm: 3.0,
             seed: 0x5eed,
             polish_start: false,
+            keep_result: false,
         }
     }
 }
@@ -363,17 +370,53 @@ impl PlaneZ {
     }
 }
 
-/// Weighted least squares of `z = a x + b y + c`; `None` when singular.
+/// The weighted points of a plane fit must spread at least this much (mm, the standard
+/// deviation across their narrowest in-plane direction) for the fit to fix the plane's tilt:
+/// points along one side's rim only (a strip a few mm wide) leave the tilt about that side to
+/// the noise, and a fit through them has turned a refinement's plane by 85 degrees (a sparse
+/// rim on a 1280 x 1024 scan two metres away: 12 points within the tolerance, all on one
+/// side, 0.3 mm apart across it). A uniform strip 35 mm wide has a spread of 10 mm. Such a
+/// fit is no fit (the step keeps its plane; docs/refinement.md, "Other resolutions").
+const MIN_PLANE_SPREAD_MM: f64 = 10.0;
+
+/// Weighted least squares of `z = a x + b y + c`; `None` when singular or when the weighted
+/// points do not span the plane (a spread under [`MIN_PLANE_SPREAD_MM`] across their
+/// narrowest direction, see there).
 fn fit_plane_weighted(points: &[Vector3<f64>], weights: &[f64]) -> Option<PlaneZ> {
+    // The in-plane spread first (weighted covariance of x and y about their mean).
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for (p, &w) in points.iter().zip(weights) {
+        if w > 0.0 {
+            sw += w;
+            sx += w * p.x;
+            sy += w * p.y;
+        }
+    }
+    if !(sw.is_finite() && sw > 0.0) {
+        return None;
+    }
+    let (mx, my) = (sx / sw, sy / sw);
+    let (mut cxx, mut cyy, mut cxy) = (0.0, 0.0, 0.0);
     let mut m = Matrix3::<f64>::zeros();
     let mut v = Vector3::<f64>::zeros();
     for (p, &w) in points.iter().zip(weights) {
         if w <= 0.0 {
             continue;
         }
+        let (dx, dy) = (p.x - mx, p.y - my);
+        cxx += w * dx * dx;
+        cyy += w * dy * dy;
+        cxy += w * dx * dy;
         let row = Vector3::new(p.x, p.y, 1.0);
         m += w * row * row.transpose();
         v += w * p.z * row;
+    }
+    let (cxx, cyy, cxy) = (cxx / sw, cyy / sw, cxy / sw);
+    let half_trace = 0.5 * (cxx + cyy);
+    let narrowest = half_trace - (0.25 * (cxx - cyy).powi(2) + cxy * cxy).sqrt();
+    // (NaN from non-finite points fails the test too.)
+    if !(narrowest.is_finite() && narrowest >= MIN_PLANE_SPREAD_MM * MIN_PLANE_SPREAD_MM) {
+        return None;
     }
     let s = m.try_inverse()? * v;
     s.iter().all(|x| x.is_finite()).then_some(PlaneZ {
@@ -1779,6 +1822,7 @@ pub fn refine_pose(
     match best {
         Some((k, pose, fit))
             if fit.score > start_fit.score
+                || (cfg.keep_result && pose != *initial)
                 || (cfg.polish_start
                     && pose != *initial
                     && is_polish(initial, &pose)
@@ -1914,6 +1958,49 @@ mod tests {
         assert!(up.is_some_and(|u| (u - 4.5).abs() < 0.3), "{up:?}");
         // One level: nothing to move.
         assert_eq!(top_level(&outline(&geo, 0.0, 600), &flat, &geo, 5.0), None);
+    }
+
+    /// Points on a strip along a side of `geo` (`side` +1: +y, -1: -y), `width` mm across,
+    /// heights `z(x, y)` plus up to 1 mm of deterministic noise.
+    fn side_strip(
+        geo: &Geometry,
+        side: f64,
+        width: f64,
+        n: usize,
+        z: impl Fn(f64, f64) -> f64,
+    ) -> Vec<Vector3<f64>> {
+        (0..n)
+            .map(|i| {
+                let x = -geo.half_l + 2.0 * geo.half_l * (i as f64 + 0.5) / n as f64;
+                let y = side * (geo.half_w - width * ((i * 7) % 11) as f64 / 10.0);
+                let noise = (i as f64 * 12.9898).sin();
+                Vector3::new(x, y, z(x, y) + noise)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn points_along_one_side_do_not_tilt_the_plane() {
+        let geo = geo();
+        let flat = PlaneZ {
+            a: 0.0,
+            b: 0.0,
+            c: 0.0,
+        };
+        // One side's rim, 2.5 mm across: the tilt about that side is the noise's, and the
+        // plane keeps its start (a least-squares fit through them tilts it by the noise).
+        let one = side_strip(&geo, 1.0, 2.5, 300, |_, _| 0.0);
+        let p = irls_plane(&one, flat, 5.0, 4);
+        assert!(
+            p.a.abs() < 1e-3 && p.b.abs() < 1e-3 && p.c.abs() < 1e-3,
+            "{p:?}"
+        );
+        // Both long sides, tilted by 0.01 across: the tilt is measured.
+        let tilted = |_: f64, y: f64| 0.01 * y;
+        let mut two = side_strip(&geo, 1.0, 2.5, 300, tilted);
+        two.extend(side_strip(&geo, -1.0, 2.5, 300, tilted));
+        let p = irls_plane(&two, flat, 5.0, 4);
+        assert!((p.b - 0.01).abs() < 1e-3 && p.a.abs() < 1e-3, "{p:?}");
     }
 
     #[test]

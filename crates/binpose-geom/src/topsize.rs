@@ -18,6 +18,10 @@
 //!    These refinements leave out the quarter-turned hypothesis of a near-square top
 //!    ([`RefineConfig::square_ratio`]): the measured length lies along x by construction.
 //!
+//! The rounds begin from the start refined under the guessed top; that refinement's result is
+//! kept even when it scores no higher than the start ([`RefineConfig::keep_result`]): under a
+//! top that is only a guess neither score says where the bin is.
+//!
 //! When that fit is weak ([`RefineConfig::is_weak`]), the rounds run again from the start
 //! as it is (not refined under the guessed top, which can slide a start a centimetre off a
 //! decimetre away) and from the guess shrunk by [`SHRUNK_GUESS`] (a guess too long puts the
@@ -592,7 +596,13 @@ pub fn refine_pose_free_size_with(
     // The full-resolution refinements' points, taken once (each refinement of the whole scan
     // would take them again).
     let fine = subsample(points, cfg.fine_max_points);
-    let start = refine_pose(&fine, initial, guess, &quick)?;
+    // (The start's refinement is kept even when it scores no higher than the start: under the
+    // guessed top neither score says where the bin is, and the rounds measure from it.)
+    let first = RefineConfig {
+        keep_result: true,
+        ..quick.clone()
+    };
+    let start = refine_pose(&fine, initial, guess, &first)?;
     let unrefined = Refinement {
         pose: *initial,
         start_pose: *initial,
