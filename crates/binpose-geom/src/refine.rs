@@ -383,35 +383,26 @@ const MIN_PLANE_SPREAD_MM: f64 = 10.0;
 /// points do not span the plane (a spread under [`MIN_PLANE_SPREAD_MM`] across their
 /// narrowest direction, see there).
 fn fit_plane_weighted(points: &[Vector3<f64>], weights: &[f64]) -> Option<PlaneZ> {
-    // The in-plane spread first (weighted covariance of x and y about their mean).
-    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
-    for (p, &w) in points.iter().zip(weights) {
-        if w > 0.0 {
-            sw += w;
-            sx += w * p.x;
-            sy += w * p.y;
-        }
-    }
-    if !(sw.is_finite() && sw > 0.0) {
-        return None;
-    }
-    let (mx, my) = (sx / sw, sy / sw);
-    let (mut cxx, mut cyy, mut cxy) = (0.0, 0.0, 0.0);
     let mut m = Matrix3::<f64>::zeros();
     let mut v = Vector3::<f64>::zeros();
     for (p, &w) in points.iter().zip(weights) {
         if w <= 0.0 {
             continue;
         }
-        let (dx, dy) = (p.x - mx, p.y - my);
-        cxx += w * dx * dx;
-        cyy += w * dy * dy;
-        cxy += w * dx * dy;
         let row = Vector3::new(p.x, p.y, 1.0);
         m += w * row * row.transpose();
         v += w * p.z * row;
     }
-    let (cxx, cyy, cxy) = (cxx / sw, cyy / sw, cxy / sw);
+    // The in-plane spread from the normal matrix's moments: its weighted covariance of x and y
+    // about their mean.
+    let sw = m[(2, 2)];
+    if !(sw.is_finite() && sw > 0.0) {
+        return None;
+    }
+    let (mx, my) = (m[(0, 2)] / sw, m[(1, 2)] / sw);
+    let cxx = m[(0, 0)] / sw - mx * mx;
+    let cyy = m[(1, 1)] / sw - my * my;
+    let cxy = m[(0, 1)] / sw - mx * my;
     let half_trace = 0.5 * (cxx + cyy);
     let narrowest = half_trace - (0.25 * (cxx - cyy).powi(2) + cxy * cxy).sqrt();
     // (NaN from non-finite points fails the test too.)
