@@ -522,6 +522,29 @@ mod tests {
         assert_close(&e, &err, 0.2, Some(([710.3, 349.9], 4.0)));
     }
 
+    /// View 4 of scene 0 of the close set's 5-scene validation twin (`xtask synth --stress
+    /// close --stress-val`): a 710 x 350 mm bin seen from 0.7 m, the frame cutting one end of
+    /// its rim 60 mm short of the corner, and the shipped network's four segments on that view.
+    /// With the height alone the cut end stayed where the rim leaves the image (596 mm long,
+    /// 5.7 cm off); deeper in the bin that end's wall is in view, and its inner face with the
+    /// walls' thickness places it.
+    #[test]
+    fn a_rim_cut_by_the_frame_ends_at_its_inner_wall() {
+        let mut config = SynthConfig::for_size(516, 386);
+        Stress::Close.apply(&mut config);
+        let seeds = (Stress::Close.val_seed(), Stress::Close.seed());
+        let sample = val_scene_view(config, 5, seeds, 0, 4);
+        let segments_mm = vec![
+            [206.284, -170.827, 939.173, -112.735, -213.624, 881.333],
+            [131.445, 400.682, 1075.578, -181.565, 367.940, 1011.049],
+            [-116.059, -211.693, 874.470, -186.897, 366.987, 1003.267],
+            [209.447, -170.759, 937.363, 146.044, 403.210, 1059.225],
+        ];
+        let scores = vec![1.0, 1.0, 0.99999997, 0.99999994];
+        let (e, err) = solve_height_only_scored(&sample, segments_mm, scores);
+        assert_close(&e, &err, 0.3, Some(([710.3, 349.9], 5.0)));
+    }
+
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow
     /// 587 x 463 mm bin two metres away, its thin rim a few pixels wide, and the shipped
     /// network's four segments on that view. A plane step of the refinement under the

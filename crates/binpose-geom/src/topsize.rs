@@ -50,7 +50,13 @@
 //! of an axis seen, that side's edge is used and the other keeps its guessed place, pushed out
 //! to where the rim is still seen on that side (the end of the rim points' run along the two
 //! sides running towards it, with no gap over [`RUN_GAP_MM`]); with neither seen the axis
-//! keeps the guess.
+//! keeps the guess. Where the wall's inner face under the side out of view is in view farther
+//! down the bin (a close view whose frame cuts the rim: deeper points lie nearer the optical
+//! axis), the face, extrapolated up to the rim, plus the walls' thickness (the median, over the
+//! measured sides, of the outer edge less the inner face behind it) places that side instead,
+//! at the last band (`Walls::inner_face`). Of the faces beyond the rim in view the innermost
+//! with nothing beyond it is taken: contents standing inside the bin have their tops beyond
+//! their faces, and a face found short of the wall can only place the side short of the truth.
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -270,6 +276,230 @@ fn measure_side(
         .map(|(alpha, _, _)| alpha)
 }
 
+/// The inner faces of the bin's walls (see [`Walls::inner_face`]): how far below the rim's
+/// top face a wall's points are taken (mm), clear of the rim's inner edge.
+const WALL_TOP_CLEAR_MM: f64 = 10.0;
+
+/// ... and how far above the bin's bottom (mm), clear of its floor and the ground.
+const WALL_FLOOR_CLEAR_MM: f64 = 20.0;
+
+/// Cells of a wall's face (mm, along the side and down the wall): a face's support is the
+/// number of cells its points occupy.
+const WALL_CELL_MM: f64 = 10.0;
+
+/// Width of a face's bin in its distance from the centre (mm); bins are taken at two
+/// phases, half a bin apart.
+const WALL_BIN_MM: f64 = 6.0;
+
+/// Leans of the inner face tried (degrees inward from the rim down: a bin's draft).
+const WALL_LEANS_DEG: [f64; 5] = [0.0, 2.0, 4.0, 6.0, 8.0];
+
+/// Cells a face needs, at least.
+const WALL_MIN_CELLS: usize = 15;
+
+/// Share of the side's length (less the corners) a face's cells must span, at least.
+const WALL_MIN_SPAN: f64 = 0.35;
+
+/// Depth a face's cells must span (mm), at least.
+const WALL_MIN_DEPTH_MM: f64 = 30.0;
+
+/// Largest wall thickness (mm) at the rim: the inner face lies at most this far inside the
+/// outer edge.
+const WALL_MAX_MM: f64 = 30.0;
+
+/// Thinnest wall (mm) a face behind a measured edge may give.
+const WALL_MIN_MM: f64 = 1.5;
+
+/// Beyond a face (mm past its bin) ...
+const WALL_BEYOND_MM: f64 = 8.0;
+
+/// ... at most this share of its cells may be occupied.
+const WALL_BEYOND_SHARE: f64 = 0.25;
+
+/// Largest grid of face bins by cells [`Walls::inner_face`] keeps (bytes, one per bin and
+/// cell): beyond it (a bin of absurd size) no wall is searched.
+const WALL_MAX_GRID: usize = 16 << 20;
+
+/// Faces nearer one another than this (mm) are one face.
+const WALL_NMS_MM: f64 = 15.0;
+
+/// Which face [`Walls::inner_face`] takes when more than one qualify.
+#[derive(Clone, Copy, PartialEq)]
+enum Prefer {
+    /// The one nearest the centre (beyond a side out of view: contents standing inside
+    /// the wall can only place the edge short of the truth, a neighbour beyond it too far).
+    Inner,
+    /// The one farthest out (behind a measured edge: the wall itself).
+    Outer,
+}
+
+/// The scan's points inside the bin for [`Walls::inner_face`]: bin-frame points between the
+/// rim and the floor (clear of both) under a pose, the posed half sizes and rim height, and the
+/// camera's position in the bin's frame.
+struct Walls {
+    interior: Vec<Vector3<f64>>,
+    cam: Vector3<f64>,
+    half: [f64; 2],
+    top_z: f64,
+}
+
+impl Walls {
+    /// The points of `pts` inside the bin `geo` (its half sizes `half`) at `to_bin`.
+    fn new(pts: &[Sample], to_bin: &ToBin, geo: &Geometry, half: [f64; 2]) -> Self {
+        let lo = -geo.top_z + WALL_FLOOR_CLEAR_MM;
+        let hi = geo.top_z - WALL_TOP_CLEAR_MM;
+        let interior = pts
+            .iter()
+            .filter(|(p, _)| {
+                let z = to_bin.z(p);
+                z >= lo && z <= hi
+            })
+            .map(|(p, _)| to_bin.apply(p))
+            .collect();
+        Self {
+            interior,
+            cam: to_bin.apply(&[0.0; 3]),
+            half,
+            top_z: geo.top_z,
+        }
+    }
+
+    /// The inner face of the wall under side `axis`, `sign` (its outward coordinate `sign *
+    /// p[axis]`), extrapolated up to the rim's top face: its outward coordinate there, searched
+    /// in `[lo, hi]` and taken as `prefer` says. A face is a plane leaning in by one of
+    /// [`WALL_LEANS_DEG`] whose interior points (away from the corners) occupy at least
+    /// [`WALL_MIN_CELLS`] cells spanning [`WALL_MIN_SPAN`] of the side and
+    /// [`WALL_MIN_DEPTH_MM`] down the wall. `None` when no face qualifies.
+    ///
+    /// Seen from above the bin, a wall's inner face faces the camera; where the image's frame
+    /// cuts the rim, the face's lower part is still in view (deeper points lie nearer the
+    /// optical axis), and it places the wall there.
+    fn inner_face(&self, axis: usize, sign: f64, lo: f64, hi: f64, prefer: Prefer) -> Option<f64> {
+        let (interior, cam, half, top_z) = (&self.interior, &self.cam, self.half, self.top_z);
+        let across = 1 - axis;
+        let lim = half[across] - (0.2 * half[across]).max(45.0);
+        if lim < 2.0 * WALL_CELL_MM || hi <= lo {
+            return None;
+        }
+        let max_lean = WALL_LEANS_DEG[WALL_LEANS_DEG.len() - 1].to_radians().tan();
+        // (outward coordinate, depth below the rim, along the side)
+        let cand: Vec<(f64, f64, f64)> = interior
+            .iter()
+            // Only points the camera sees from the bin's inner side: a wall's outer face, which
+            // leans up towards a camera above when drafted, is seen only within its lean of the
+            // camera's place or beyond it.
+            .filter(|p| {
+                p[across].abs() <= lim
+                    && sign * (p[axis] - cam[axis])
+                        > (cam.z - p.z).max(0.0) * max_lean + WALL_BIN_MM
+            })
+            .map(|p| (sign * p[axis], top_z - p.z, p[across] + lim))
+            .filter(|(u, d, _)| *u <= hi && u + d * max_lean >= lo)
+            .collect();
+        if cand.len() < WALL_MIN_CELLS {
+            return None;
+        }
+        let span_cells = (2.0 * lim / WALL_CELL_MM).ceil();
+        // Each lean and phase's bins of the face's coordinate at rim height, and in each the
+        // distinct cells occupied (a stamp per bin and cell, no sorting): the bins' count and the
+        // cells' index ranges.
+        let a_max = cand
+            .iter()
+            .map(|(u, d, _)| u + d * max_lean)
+            .fold(f64::NEG_INFINITY, f64::max)
+            .min(hi);
+        let n_bins = ((a_max - lo) / WALL_BIN_MM).floor() as usize + 2;
+        let cell = |v: f64| (v / WALL_CELL_MM) as usize;
+        let n_c = cand.iter().map(|(_, _, c)| cell(*c)).max().unwrap_or(0) + 1;
+        let n_d = cand.iter().map(|(_, d, _)| cell(*d)).max().unwrap_or(0) + 1;
+        if n_bins.saturating_mul(n_c).saturating_mul(n_d) > WALL_MAX_GRID {
+            return None;
+        }
+        let mut stamp = vec![0u8; n_bins * n_c * n_d];
+        let mut bins = vec![(0usize, usize::MAX, 0usize, usize::MAX, 0usize); n_bins];
+        // (face coordinate of the bin's centre, cells, lean) of each qualifying bin
+        let mut faces: Vec<(f64, usize, f64)> = Vec::new();
+        let mut pass = 0u8;
+        for lean in WALL_LEANS_DEG {
+            let t = lean.to_radians().tan();
+            for phase in [0.0, 0.5 * WALL_BIN_MM] {
+                pass += 1;
+                bins.fill((0, usize::MAX, 0, usize::MAX, 0));
+                for (u, d, c) in &cand {
+                    let a = u + d * t;
+                    if a < lo || a > hi {
+                        continue;
+                    }
+                    let k = ((a - lo + phase) / WALL_BIN_MM).floor() as usize;
+                    let (ci, di) = (cell(*c), cell(*d));
+                    let Some(s) = stamp.get_mut((k * n_c + ci) * n_d + di) else {
+                        continue;
+                    };
+                    if *s != pass {
+                        *s = pass;
+                        let b = &mut bins[k];
+                        *b = (b.0 + 1, b.1.min(ci), b.2.max(ci), b.3.min(di), b.4.max(di));
+                    }
+                }
+                for (k, &(cells, c_lo, c_hi, d_lo, d_hi)) in bins.iter().enumerate() {
+                    if cells < WALL_MIN_CELLS {
+                        continue;
+                    }
+                    let span = (c_hi - c_lo + 1) as f64;
+                    let depth = (d_hi - d_lo + 1) as f64 * WALL_CELL_MM;
+                    if span >= WALL_MIN_SPAN * span_cells && depth >= WALL_MIN_DEPTH_MM {
+                        let centre = lo - phase + (k as f64 + 0.5) * WALL_BIN_MM;
+                        faces.push((centre, cells, t));
+                    }
+                }
+            }
+        }
+        // A face seen at a lean not its own smears over several bins, each of which may still
+        // qualify: of faces within `WALL_NMS_MM` of one another only the one with the most cells
+        // (its own lean) stands.
+        faces.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.total_cmp(&b.0)));
+        let mut kept: Vec<(f64, usize, f64)> = Vec::new();
+        for f in faces {
+            if kept.iter().all(|k| (k.0 - f.0).abs() > WALL_NMS_MM) {
+                kept.push(f);
+            }
+        }
+        // Then, in the preferred order, the first with nothing beyond it (contents inside the bin
+        // stand in front of their own tops; beyond the wall's inner face is the wall).
+        let mut faces = kept;
+        match prefer {
+            Prefer::Inner => faces.sort_by(|a, b| a.0.total_cmp(&b.0)),
+            Prefer::Outer => faces.sort_by(|a, b| b.0.total_cmp(&a.0)),
+        }
+        let beyond = |centre: f64, t: f64| {
+            let mut cells: Vec<(u32, u32)> = cand
+                .iter()
+                .filter(|(u, d, _)| u + d * t > centre + 0.5 * WALL_BIN_MM + WALL_BEYOND_MM)
+                .map(|(_, d, c)| ((c / WALL_CELL_MM) as u32, (d / WALL_CELL_MM) as u32))
+                .collect();
+            cells.sort_unstable();
+            cells.dedup();
+            cells.len()
+        };
+        let &(centre, _, t) = faces
+            .iter()
+            .find(|f| beyond(f.0, f.2) as f64 <= WALL_BEYOND_SHARE * f.1 as f64)?;
+        // The face's place: the median of its points near the bin's centre, then of those near
+        // that (a face at a bin's edge would be pulled towards its centre).
+        let median_near = |at: f64, within: f64| {
+            let mut on: Vec<f64> = cand
+                .iter()
+                .map(|(u, d, _)| u + d * t)
+                .filter(|a| (a - at).abs() <= within)
+                .collect();
+            on.sort_by(f64::total_cmp);
+            (!on.is_empty()).then(|| on[on.len() / 2])
+        };
+        let near = median_near(centre, WALL_BIN_MM)?;
+        median_near(near, 0.5 * WALL_BIN_MM)
+    }
+}
+
 /// One measurement at the shrinking bands: the updated half sizes and pose, and which axes
 /// were measured (at the last band).
 fn measure(
@@ -320,10 +550,32 @@ fn measure(
             let z = b.z - geo.top_z;
             z >= lo && z <= hi
         });
-        let edge = |side| measure_side(&top, &geo, side, band, cfg);
+        let edges: [Option<f64>; 4] =
+            std::array::from_fn(|side| measure_side(&top, &geo, side, band, cfg));
+        // A side out of view (one of an axis' two measured): the wall's inner face under it,
+        // and the walls' thickness from the faces behind the measured edges (their median).
+        // (At the last band only: the cut side's place does not move the measured sides, and
+        // the search is the measurement's most costly part.)
+        let one_sided = (0..2).any(|a| edges[2 * a].is_some() != edges[2 * a + 1].is_some());
+        let last = band == MEASURE_BANDS_MM[MEASURE_BANDS_MM.len() - 1];
+        let walls = (last && one_sided).then(|| {
+            let walls = Walls::new(pts, &to_bin, &geo, half);
+            let mut thick: Vec<f64> = (0..4)
+                .filter_map(|side| {
+                    let (axis, sign) = (side / 2, if side % 2 == 0 { 1.0 } else { -1.0 });
+                    let e = half[axis] + edges[side]?;
+                    let a = walls.inner_face(axis, sign, e - WALL_MAX_MM, e, Prefer::Outer)?;
+                    // (A face at the edge is none: smeared points of another lean.)
+                    Some(e - a).filter(|t| *t >= WALL_MIN_MM)
+                })
+                .collect();
+            thick.sort_by(f64::total_cmp);
+            let t = (!thick.is_empty()).then(|| thick[(thick.len() - 1) / 2]);
+            (walls, t)
+        });
         let mut shift = Vector3::zeros();
         for axis in 0..2 {
-            let (plus, minus) = (edge(2 * axis), edge(2 * axis + 1));
+            let (plus, minus) = (edges[2 * axis], edges[2 * axis + 1]);
             // One side seen: its edge is where it was measured; the other side keeps its
             // guessed place, pushed out to where the rim is still seen on that side: along
             // the two sides that run towards it, the end of the rim points' run from the
@@ -345,7 +597,19 @@ fn measure(
                     }
                     seen = c;
                 }
-                let other = half[axis].max(seen);
+                // The wall's inner face beyond the rim seen, and the walls' thickness.
+                let wall = walls
+                    .as_ref()
+                    .filter(|_| seen > 0.0)
+                    .and_then(|(walls, t)| {
+                        let lo = seen - WALL_MAX_MM;
+                        let a = walls.inner_face(axis, sign, lo, f64::INFINITY, Prefer::Inner)?;
+                        Some(a + (*t)?)
+                    });
+                // (The wall's place replaces the guess: kept as the farther of the two, a
+                // guess 15 mm too long would have stayed on two close validation views, 0.8 cm
+                // off.)
+                let other = wall.map_or(half[axis].max(seen), |w| seen.max(w));
                 (measured_edge, other)
             };
             let edges = match (plus, minus) {

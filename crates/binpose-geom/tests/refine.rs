@@ -5,7 +5,7 @@
 use binpose_geom::refine::{refine_pose, score_pose, BinBox, RefineConfig};
 use binpose_geom::topsize::{refine_pose_free_size, top_guess_from_segments};
 use binpose_geom::{BinDimensions, GeomError, Pose};
-use nalgebra::{Point3, Rotation3, Vector3};
+use nalgebra::{Point3, Rotation3, Vector2, Vector3};
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -86,6 +86,11 @@ fn scene_walls(
             }
         }
     }
+    to_camera(&local, pose, &mut rng)
+}
+
+/// Bin-frame points to the camera's frame at `pose`, with +-0.4 mm of depth noise.
+fn to_camera(local: &[Point3<f64>], pose: &Pose, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
     local
         .iter()
         .map(|p| {
@@ -412,6 +417,118 @@ fn free_size_keeps_the_guess_for_an_axis_cut_by_the_frame() {
     // on, farther out on some rows): the cut side is pushed out to where the rim leaves the
     // image, at least 480 mm from the seen side, and not past the true 600.
     run(420.0, 475.0, 605.0);
+}
+
+/// Points (camera mm) of a bin seen from inside its outline: the rim's top face (wall 6 mm),
+/// the four walls' inner faces from the rim down to the floor, the bin's floor and the floor
+/// around; with `box_face`, a box standing on the bin's floor, its face towards the centre at
+/// x = +250 and its top 120 mm above the floor.
+fn scene_inside(bin: &BinBox, pose: &Pose, spacing: f64, box_face: bool) -> Vec<[f32; 3]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let (l, w, h) = (bin.length_mm / 2.0, bin.width_mm / 2.0, bin.height_mm / 2.0);
+    let t = 6.0;
+    let grid = |a0: f64, a1: f64| {
+        let n = ((a1 - a0) / spacing).ceil() as usize;
+        (0..=n).map(move |i| a0 + (a1 - a0) * i as f64 / n.max(1) as f64)
+    };
+    let mut local: Vec<Point3<f64>> = Vec::new();
+    for x in grid(-l, l) {
+        for y in grid(-w, w) {
+            if x.abs() > l - t || y.abs() > w - t {
+                local.push(Point3::new(x, y, h));
+            }
+        }
+    }
+    for z in grid(-h + 8.0, h - spacing) {
+        for y in grid(-w + t, w - t) {
+            local.push(Point3::new(l - t, y, z));
+            local.push(Point3::new(-l + t, y, z));
+        }
+        for x in grid(-l + t, l - t) {
+            local.push(Point3::new(x, w - t, z));
+            local.push(Point3::new(x, -w + t, z));
+        }
+    }
+    let (bx, by, bz) = (250.0, 80.0, -h + 8.0 + 120.0);
+    for x in grid(-l + t, l - t) {
+        for y in grid(-w + t, w - t) {
+            if !(box_face && x >= bx && y.abs() <= by) {
+                local.push(Point3::new(x, y, -h + 8.0));
+            }
+        }
+    }
+    if box_face {
+        for x in grid(bx, l - t) {
+            for y in grid(-by, by) {
+                local.push(Point3::new(x, y, bz));
+            }
+        }
+        for z in grid(-h + 8.0, bz) {
+            for y in grid(-by, by) {
+                local.push(Point3::new(bx, y, z));
+            }
+        }
+    }
+    for x in grid(-l - 200.0, l + 200.0) {
+        for y in grid(-w - 200.0, w + 200.0) {
+            if x.abs() > l || y.abs() > w {
+                local.push(Point3::new(x, y, -h));
+            }
+        }
+    }
+    to_camera(&local, pose, &mut rng)
+}
+
+/// A close view: the frame cuts the bin's +x rim at x = +250 (of +300), but deeper in the bin
+/// the +x wall's inner face is in view (deeper points lie nearer the optical axis). The cut
+/// side is placed by that face and the walls' thickness behind the measured edges: the
+/// length is the true one (the rim in view alone gives about 550 mm), also with a box
+/// standing inside in front of the wall (its face has its own top beyond it: not the wall).
+#[test]
+fn free_size_places_a_side_cut_by_the_frame_by_its_inner_wall() {
+    // Looking down on the bin from 575 mm above its rim, the optical axis near its centre.
+    let r = Rotation3::from_euler_angles(std::f64::consts::PI - 0.03, 0.02, 0.04);
+    let gt = Pose::new(r, Vector3::new(20.0, -15.0, 700.0));
+    let (w, h, f) = (800usize, 600usize, 500.0);
+    let project = |x: f64, y: f64| {
+        let c = gt.transform_bin_to_camera(&Point3::new(x, y, 125.0));
+        Vector2::new(
+            f * c.x / c.z + w as f64 / 2.0,
+            f * c.y / c.z + h as f64 / 2.0,
+        )
+    };
+    // Cut on the image axis +x runs along most, where the rim's x = +250 is nearest the
+    // centre: the whole +x side is out of view.
+    let along = project(300.0, 0.0) - project(0.0, 0.0);
+    let (a, b) = (project(250.0, -200.0), project(250.0, 200.0));
+    let (cols, rows) = if along.x.abs() > along.y.abs() {
+        if along.x > 0.0 {
+            (0..a.x.min(b.x) as usize, 0..h)
+        } else {
+            (a.x.max(b.x) as usize..w, 0..h)
+        }
+    } else if along.y > 0.0 {
+        (0..w, 0..a.y.min(b.y) as usize)
+    } else {
+        (0..w, a.y.max(b.y) as usize..h)
+    };
+    let cfg = RefineConfig::default();
+    for box_face in [false, true] {
+        let pts = scene_inside(&bin(), &gt, 2.0, box_face);
+        let (cloud, width) = structured(&pts, f, (w, h), cols.clone(), rows.clone());
+        // The rim in view reaches x = +250 and the image's frame.
+        let guess = BinDimensions::new(500.0, 380.0, 250.0).unwrap();
+        let out = refine_pose_free_size(&cloud, width, &gt, &guess, &cfg).unwrap();
+        assert_eq!(out.top.measured, [false, true], "{:?}", out.top);
+        assert!(
+            (out.top.length_mm - 600.0).abs() < 5.0,
+            "{box_face}: {:?}",
+            out.top
+        );
+        assert!((out.top.width_mm - 400.0).abs() < 4.0, "{:?}", out.top);
+        let (et, er) = errors(&gt, &out.refinement.pose);
+        assert!(et < 3.0 && er < 0.5, "{box_face}: {et} mm, {er} deg");
+    }
 }
 
 /// The guess from the segments of a perfect detection is the true top.
