@@ -56,7 +56,8 @@
 //! measured sides, of the outer edge less the inner face behind it) places that side instead,
 //! at the last band (`Walls::inner_face`). Of the faces beyond the rim in view the innermost
 //! with nothing beyond it is taken: contents standing inside the bin have their tops beyond
-//! their faces, and a face found short of the wall can only place the side short of the truth.
+//! their faces (unless the frame cuts those too), and a face found short of the wall places
+//! the side short of the truth, not past it.
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -317,8 +318,12 @@ const WALL_BEYOND_MM: f64 = 8.0;
 const WALL_BEYOND_SHARE: f64 = 0.25;
 
 /// Largest grid of face bins by cells [`Walls::inner_face`] keeps (bytes, one per bin and
-/// cell): beyond it (a bin of absurd size) no wall is searched.
+/// cell; the bins are at most [`WALL_REACH_MM`] deep): beyond it (a bin of absurd height or
+/// size) no wall is searched.
 const WALL_MAX_GRID: usize = 16 << 20;
+
+/// A side out of view lies at most this far (mm) beyond the rim in view.
+const WALL_REACH_MM: f64 = 1500.0;
 
 /// Faces nearer one another than this (mm) are one face.
 const WALL_NMS_MM: f64 = 15.0;
@@ -344,7 +349,8 @@ struct Walls {
 }
 
 impl Walls {
-    /// The points of `pts` inside the bin `geo` (its half sizes `half`) at `to_bin`.
+    /// The points of `pts` between the rim and the floor of the bin `geo` at `to_bin` (by height
+    /// only: contents and neighbours in that slab stay), with the posed half sizes `half`.
     fn new(pts: &[Sample], to_bin: &ToBin, geo: &Geometry, half: [f64; 2]) -> Self {
         let lo = -geo.top_z + WALL_FLOOR_CLEAR_MM;
         let hi = geo.top_z - WALL_TOP_CLEAR_MM;
@@ -366,10 +372,12 @@ impl Walls {
 
     /// The inner face of the wall under side `axis`, `sign` (its outward coordinate `sign *
     /// p[axis]`), extrapolated up to the rim's top face: its outward coordinate there, searched
-    /// in `[lo, hi]` and taken as `prefer` says. A face is a plane leaning in by one of
+    /// in `[lo, hi]` (`hi` at most [`WALL_REACH_MM`] beyond `lo`; the median of a face's points
+    /// may fall a few mm outside) and taken as `prefer` says. A face is a plane leaning in by one of
     /// [`WALL_LEANS_DEG`] whose interior points (away from the corners) occupy at least
     /// [`WALL_MIN_CELLS`] cells spanning [`WALL_MIN_SPAN`] of the side and
-    /// [`WALL_MIN_DEPTH_MM`] down the wall. `None` when no face qualifies.
+    /// [`WALL_MIN_DEPTH_MM`] down the wall (in whole cells, counted inclusively). `None` when no
+    /// face qualifies.
     ///
     /// Seen from above the bin, a wall's inner face faces the camera; where the image's frame
     /// cuts the rim, the face's lower part is still in view (deeper points lie nearer the
@@ -378,7 +386,8 @@ impl Walls {
         let (interior, cam, half, top_z) = (&self.interior, &self.cam, self.half, self.top_z);
         let across = 1 - axis;
         let lim = half[across] - (0.2 * half[across]).max(45.0);
-        if lim < 2.0 * WALL_CELL_MM || hi <= lo {
+        let hi = hi.min(lo + WALL_REACH_MM);
+        if !(lim >= 2.0 * WALL_CELL_MM && lo.is_finite() && hi > lo) {
             return None;
         }
         let max_lean = WALL_LEANS_DEG[WALL_LEANS_DEG.len() - 1].to_radians().tan();
@@ -416,15 +425,17 @@ impl Walls {
             return None;
         }
         let mut stamp = vec![0u8; n_bins * n_c * n_d];
-        let mut bins = vec![(0usize, usize::MAX, 0usize, usize::MAX, 0usize); n_bins];
-        // (face coordinate of the bin's centre, cells, lean) of each qualifying bin
-        let mut faces: Vec<(f64, usize, f64)> = Vec::new();
+        let empty = (0usize, usize::MAX, 0usize, usize::MAX, 0usize, 0usize);
+        let mut bins = vec![empty; n_bins];
+        // (face coordinate of the bin's centre, cells, lean, the cells' mean depth) of each
+        // qualifying bin
+        let mut faces: Vec<(f64, usize, f64, f64)> = Vec::new();
         let mut pass = 0u8;
         for lean in WALL_LEANS_DEG {
             let t = lean.to_radians().tan();
             for phase in [0.0, 0.5 * WALL_BIN_MM] {
                 pass += 1;
-                bins.fill((0, usize::MAX, 0, usize::MAX, 0));
+                bins.fill(empty);
                 for (u, d, c) in &cand {
                     let a = u + d * t;
                     if a < lo || a > hi {
@@ -438,10 +449,17 @@ impl Walls {
                     if *s != pass {
                         *s = pass;
                         let b = &mut bins[k];
-                        *b = (b.0 + 1, b.1.min(ci), b.2.max(ci), b.3.min(di), b.4.max(di));
+                        *b = (
+                            b.0 + 1,
+                            b.1.min(ci),
+                            b.2.max(ci),
+                            b.3.min(di),
+                            b.4.max(di),
+                            b.5 + di,
+                        );
                     }
                 }
-                for (k, &(cells, c_lo, c_hi, d_lo, d_hi)) in bins.iter().enumerate() {
+                for (k, &(cells, c_lo, c_hi, d_lo, d_hi, d_sum)) in bins.iter().enumerate() {
                     if cells < WALL_MIN_CELLS {
                         continue;
                     }
@@ -449,18 +467,24 @@ impl Walls {
                     let depth = (d_hi - d_lo + 1) as f64 * WALL_CELL_MM;
                     if span >= WALL_MIN_SPAN * span_cells && depth >= WALL_MIN_DEPTH_MM {
                         let centre = lo - phase + (k as f64 + 0.5) * WALL_BIN_MM;
-                        faces.push((centre, cells, t));
+                        let mid = (d_sum as f64 / cells as f64 + 0.5) * WALL_CELL_MM;
+                        faces.push((centre, cells, t, mid));
                     }
                 }
             }
         }
         // A face seen at a lean not its own smears over several bins, each of which may still
-        // qualify: of faces within `WALL_NMS_MM` of one another only the one with the most cells
-        // (its own lean) stands.
+        // qualify, and far from its place at the rim's height when seen only deep down: of
+        // faces whose places at their cells' mean depth lie within `WALL_NMS_MM` of one another
+        // only the one with the most cells (its own lean) stands.
         faces.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.total_cmp(&b.0)));
-        let mut kept: Vec<(f64, usize, f64)> = Vec::new();
+        let at_depth = |f: &(f64, usize, f64, f64)| f.0 - f.3 * f.2;
+        let mut kept: Vec<(f64, usize, f64, f64)> = Vec::new();
         for f in faces {
-            if kept.iter().all(|k| (k.0 - f.0).abs() > WALL_NMS_MM) {
+            if kept
+                .iter()
+                .all(|k| (at_depth(k) - at_depth(&f)).abs() > WALL_NMS_MM)
+            {
                 kept.push(f);
             }
         }
@@ -481,7 +505,7 @@ impl Walls {
             cells.dedup();
             cells.len()
         };
-        let &(centre, _, t) = faces
+        let &(centre, _, t, _) = faces
             .iter()
             .find(|f| beyond(f.0, f.2) as f64 <= WALL_BEYOND_SHARE * f.1 as f64)?;
         // The face's place: the median of its points near the bin's centre, then of those near
