@@ -999,3 +999,39 @@ pub fn take_off_ledge(
     let coarse = subsample(points, cfg.max_points);
     off_the_ledge(&fine, free, cfg, &ledge, (&pts, &coarse))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A wall's inner face at x = +294 mm, 20-200 mm below the rim, and one point 1e25 mm out
+    /// in the same slab: the face is found, the far point is out of the search's reach (with no
+    /// bound its grid's size overflowed), and a bound that is not a number finds nothing.
+    #[test]
+    fn a_far_point_leaves_the_wall_search_alone() {
+        let mut interior = Vec::new();
+        for d in (20..200).step_by(4) {
+            for y in (-150..=150).step_by(4) {
+                interior.push(Vector3::new(294.0, f64::from(y), 125.0 - f64::from(d)));
+            }
+        }
+        interior.push(Vector3::new(1e25, 0.0, 0.0));
+        let walls = Walls {
+            interior,
+            cam: Vector3::new(0.0, 0.0, 700.0),
+            half: [300.0, 200.0],
+            top_z: 125.0,
+        };
+        let a = walls
+            .inner_face(0, 1.0, 220.0, f64::INFINITY, Prefer::Inner)
+            .expect("the face");
+        assert!((a - 294.0).abs() < 1.0, "{a}");
+        assert!(walls
+            .inner_face(0, 1.0, f64::NAN, f64::INFINITY, Prefer::Inner)
+            .is_none());
+        // The face is no face from the other side's search.
+        assert!(walls
+            .inner_face(0, -1.0, 220.0, f64::INFINITY, Prefer::Inner)
+            .is_none());
+    }
+}
