@@ -329,13 +329,40 @@ const WALL_REACH_MM: f64 = 1500.0;
 const WALL_NMS_MM: f64 = 15.0;
 
 /// Which face [`Walls::inner_face`] takes when more than one qualify.
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, Copy)]
 enum Prefer {
     /// The one nearest the centre (beyond a side out of view: contents standing inside
     /// the wall can only place the edge short of the truth, a neighbour beyond it too far).
     Inner,
     /// The one farthest out (behind a measured edge: the wall itself).
     Outer,
+}
+
+/// One bin of a face's coordinate in [`Walls::inner_face`]: its distinct cells, their index
+/// ranges along the side and down the wall, and the sum of their depth indices.
+#[derive(Clone, Copy)]
+struct FaceBin {
+    cells: usize,
+    c: (usize, usize),
+    d: (usize, usize),
+    d_sum: usize,
+}
+
+impl FaceBin {
+    const EMPTY: Self = Self {
+        cells: 0,
+        c: (usize::MAX, 0),
+        d: (usize::MAX, 0),
+        d_sum: 0,
+    };
+
+    /// A cell not counted in this bin before.
+    fn add(&mut self, ci: usize, di: usize) {
+        self.cells += 1;
+        self.c = (self.c.0.min(ci), self.c.1.max(ci));
+        self.d = (self.d.0.min(di), self.d.1.max(di));
+        self.d_sum += di;
+    }
 }
 
 /// The scan's points inside the bin for [`Walls::inner_face`]: bin-frame points between the
@@ -350,8 +377,8 @@ struct Walls {
 
 impl Walls {
     /// The points of `pts` between the rim and the floor of the bin `geo` at `to_bin` (by height
-    /// only: contents and neighbours in that slab stay), with the posed half sizes `half`.
-    fn new(pts: &[Sample], to_bin: &ToBin, geo: &Geometry, half: [f64; 2]) -> Self {
+    /// only: contents and neighbours in that slab stay).
+    fn new(pts: &[Sample], to_bin: &ToBin, geo: &Geometry) -> Self {
         let lo = -geo.top_z + WALL_FLOOR_CLEAR_MM;
         let hi = geo.top_z - WALL_TOP_CLEAR_MM;
         let interior = pts
@@ -365,7 +392,7 @@ impl Walls {
         Self {
             interior,
             cam: to_bin.apply(&[0.0; 3]),
-            half,
+            half: [geo.half_l, geo.half_w],
             top_z: geo.top_z,
         }
     }
@@ -373,8 +400,8 @@ impl Walls {
     /// The inner face of the wall under side `axis`, `sign` (its outward coordinate `sign *
     /// p[axis]`), extrapolated up to the rim's top face: its outward coordinate there, searched
     /// in `[lo, hi]` (`hi` at most [`WALL_REACH_MM`] beyond `lo`; the median of a face's points
-    /// may fall a few mm outside) and taken as `prefer` says. A face is a plane leaning in by one of
-    /// [`WALL_LEANS_DEG`] whose interior points (away from the corners) occupy at least
+    /// may fall a few mm outside) and taken as `prefer` says. A face is a plane leaning in by one
+    /// of [`WALL_LEANS_DEG`] whose interior points (away from the corners) occupy at least
     /// [`WALL_MIN_CELLS`] cells spanning [`WALL_MIN_SPAN`] of the side and
     /// [`WALL_MIN_DEPTH_MM`] down the wall (in whole cells, counted inclusively). `None` when no
     /// face qualifies.
@@ -425,8 +452,7 @@ impl Walls {
             return None;
         }
         let mut stamp = vec![0u8; n_bins * n_c * n_d];
-        let empty = (0usize, usize::MAX, 0usize, usize::MAX, 0usize, 0usize);
-        let mut bins = vec![empty; n_bins];
+        let mut bins = vec![FaceBin::EMPTY; n_bins];
         // (face coordinate of the bin's centre, cells, lean, the cells' mean depth) of each
         // qualifying bin
         let mut faces: Vec<(f64, usize, f64, f64)> = Vec::new();
@@ -435,7 +461,7 @@ impl Walls {
             let t = lean.to_radians().tan();
             for phase in [0.0, 0.5 * WALL_BIN_MM] {
                 pass += 1;
-                bins.fill(empty);
+                bins.fill(FaceBin::EMPTY);
                 for (u, d, c) in &cand {
                     let a = u + d * t;
                     if a < lo || a > hi {
@@ -448,27 +474,19 @@ impl Walls {
                     };
                     if *s != pass {
                         *s = pass;
-                        let b = &mut bins[k];
-                        *b = (
-                            b.0 + 1,
-                            b.1.min(ci),
-                            b.2.max(ci),
-                            b.3.min(di),
-                            b.4.max(di),
-                            b.5 + di,
-                        );
+                        bins[k].add(ci, di);
                     }
                 }
-                for (k, &(cells, c_lo, c_hi, d_lo, d_hi, d_sum)) in bins.iter().enumerate() {
-                    if cells < WALL_MIN_CELLS {
+                for (k, b) in bins.iter().enumerate() {
+                    if b.cells < WALL_MIN_CELLS {
                         continue;
                     }
-                    let span = (c_hi - c_lo + 1) as f64;
-                    let depth = (d_hi - d_lo + 1) as f64 * WALL_CELL_MM;
+                    let span = (b.c.1 - b.c.0 + 1) as f64;
+                    let depth = (b.d.1 - b.d.0 + 1) as f64 * WALL_CELL_MM;
                     if span >= WALL_MIN_SPAN * span_cells && depth >= WALL_MIN_DEPTH_MM {
                         let centre = lo - phase + (k as f64 + 0.5) * WALL_BIN_MM;
-                        let mid = (d_sum as f64 / cells as f64 + 0.5) * WALL_CELL_MM;
-                        faces.push((centre, cells, t, mid));
+                        let mid = (b.d_sum as f64 / b.cells as f64 + 0.5) * WALL_CELL_MM;
+                        faces.push((centre, b.cells, t, mid));
                     }
                 }
             }
@@ -580,10 +598,11 @@ fn measure(
         // and the walls' thickness from the faces behind the measured edges (their median).
         // (At the last band only: the cut side's place does not move the measured sides, and
         // the search is the measurement's most costly part.)
-        let one_sided = (0..2).any(|a| edges[2 * a].is_some() != edges[2 * a + 1].is_some());
+        let side_out = (0..2).any(|a| edges[2 * a].is_some() != edges[2 * a + 1].is_some());
         let last = band == MEASURE_BANDS_MM[MEASURE_BANDS_MM.len() - 1];
-        let walls = (last && one_sided).then(|| {
-            let walls = Walls::new(pts, &to_bin, &geo, half);
+        // (The walls' points and their thickness; none without a thickness.)
+        let walls = (last && side_out).then(|| Walls::new(pts, &to_bin, &geo));
+        let walls = walls.and_then(|walls| {
             let mut thick: Vec<f64> = (0..4)
                 .filter_map(|side| {
                     let (axis, sign) = (side / 2, if side % 2 == 0 { 1.0 } else { -1.0 });
@@ -594,8 +613,8 @@ fn measure(
                 })
                 .collect();
             thick.sort_by(f64::total_cmp);
-            let t = (!thick.is_empty()).then(|| thick[(thick.len() - 1) / 2]);
-            (walls, t)
+            let t = *thick.get((thick.len().max(1) - 1) / 2)?;
+            Some((walls, t))
         });
         let mut shift = Vector3::zeros();
         for axis in 0..2 {
@@ -628,7 +647,7 @@ fn measure(
                     .and_then(|(walls, t)| {
                         let lo = seen - WALL_MAX_MM;
                         let a = walls.inner_face(axis, sign, lo, f64::INFINITY, Prefer::Inner)?;
-                        Some(a + (*t)?)
+                        Some(a + t)
                     });
                 // (The wall's place replaces the guess: kept as the farther of the two, a
                 // guess 15 mm too long would have stayed on two close validation views, 0.8 cm
