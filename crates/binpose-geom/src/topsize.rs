@@ -24,11 +24,13 @@
 //!
 //! When that fit is weak ([`RefineConfig::is_weak`]), the rounds run again from the start
 //! as it is (not refined under the guessed top, which can slide a start a centimetre off a
-//! decimetre away) and from the guess shrunk by [`SHRUNK_GUESS`] (a guess too long puts the
+//! decimetre away), from the guess shrunk by [`SHRUNK_GUESS`] (a guess too long puts the
 //! posed sides beyond the rim's edge, where a flange at the rim's height joins the rim's run
-//! and the top settles too wide, with the plane tilted onto the flange); a result replaces
-//! the first one when it measured more axes or, both axes measured on both, scores higher
-//! (the shrunk one only with both axes measured).
+//! and the top settles too wide, with the plane tilted onto the flange) and, while the fit is
+//! still weak, from the guess grown by [`GROWN_GUESS`] (a guess too short puts them inside
+//! the rim, where contents standing above it cross the plane band and hold the top); a result
+//! replaces the first one when it measured more axes or, both axes measured on both, scores
+//! higher (the scaled ones only with both axes measured).
 //!
 //! When the final fit sits on a flange or ledge below the rim ([`take_off_ledge`]; the rim's face a
 //! step up inside the posed outline, seen in the heights' profile across each side:
@@ -88,6 +90,13 @@ const MEASURE_MAX_POINTS: usize = 200_000;
 /// The second guess of a weak measurement, as a fraction of the first (chosen on the
 /// validation split: 0.9 and 0.95 alike, 0.85 worse).
 pub const SHRUNK_GUESS: f64 = 0.9;
+
+/// The third guess of a weak measurement, as a fraction of the first: a guess too short puts
+/// the posed outline inside the rim, where contents standing above it hold the plane band
+/// (chosen on the tall-clutter validation twin, height only: 1.05, 1.1, 1.15 and 1.2 took its
+/// mean 0.37 / 0.63 cm / deg to 0.22 / 0.28, 0.20 / 0.26, 0.20 / 0.26 and 0.17 / 0.38; every
+/// other validation set unchanged with 1.1).
+pub const GROWN_GUESS: f64 = 1.1;
 
 /// A fit off a ledge ([`take_off_ledge`]) replaces the fit on it when it scores at least this
 /// share of the other's score, the other scored with the rim's face above it counted against
@@ -936,18 +945,25 @@ pub fn refine_pose_free_size_with(
     // 2. the guess shrunk by [`SHRUNK_GUESS`]: a guess too long puts the posed sides beyond
     //    the rim's edge, where a flange at the rim's height joins the rim's run and the top
     //    settles too wide (with the plane tilted onto the flange); a shrunk one's sides lie on
-    //    the rim. Taken only with both axes measured: an axis not measured would keep the
-    //    shrunk guess (the guess is all there is along a side out of view, and a shorter one
-    //    scores higher there for covering more of the outline in view).
-    if retry(&best) {
-        let small = BinDimensions::new(
-            guess.length_mm * SHRUNK_GUESS,
-            guess.width_mm * SHRUNK_GUESS,
+    //    the rim;
+    // 3. the guess grown by [`GROWN_GUESS`]: a guess too short puts them inside the rim, where
+    //    the faces of contents standing above it cross the plane band, and the top settles on
+    //    the contents (the plane tilted onto their tops); a grown one's sides lie on the rim.
+    // Each taken only with both axes measured: an axis not measured would keep the scaled
+    // guess (the guess is all there is along a side out of view, and a shorter one scores
+    // higher there for covering more of the outline in view).
+    for factor in [SHRUNK_GUESS, GROWN_GUESS] {
+        if !retry(&best) {
+            break;
+        }
+        let scaled = BinDimensions::new(
+            guess.length_mm * factor,
+            guess.width_mm * factor,
             guess.height_mm,
         )?;
-        let shrunk = refine_pose(&fine, initial, &small, &quick)
-            .and_then(|st| measure_rounds(&pts, &coarse, st, &small, &measured_cfg));
-        if let Ok(t) = shrunk {
+        let rounds = refine_pose(&fine, initial, &scaled, &quick)
+            .and_then(|st| measure_rounds(&pts, &coarse, st, &scaled, &measured_cfg));
+        if let Ok(t) = rounds {
             if t.2 == [true, true] && replaces(&t, &best, false) {
                 best = t;
             }
