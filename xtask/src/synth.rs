@@ -570,6 +570,30 @@ mod tests {
         assert!(e.reliable, "fit {:?}", e.fit);
     }
 
+    /// View 8 of scene 0 of the tall-clutter set's five-scene validation twin: the same bin
+    /// seen 33 degrees off its axis, the frame cutting its rim, boxes filling it and standing
+    /// above the rim, and the shipped network's four segments on that view. A measurement from
+    /// a right pose (386 x 284 mm) took the boxes' tops, a level 3-10 mm above the rim, for the
+    /// rim's face: a level filling the bin met every angular sector around the outline's centre,
+    /// as the rim does. Only points in the outline's outer part now count for the sectors
+    /// (`refine::topmost_level`); before, the fit ended 4.3 cm and 17.9 degrees off.
+    #[test]
+    fn boxes_just_above_the_rim_filling_the_bin_are_not_its_face() {
+        let mut config = SynthConfig::for_size(516, 386);
+        Stress::TallClutter.apply(&mut config);
+        let seeds = (Stress::TallClutter.val_seed(), Stress::TallClutter.seed());
+        let sample = val_scene_view(config, 5, seeds, 0, 8);
+        let segments_mm = vec![
+            [124.090, 37.702, 898.229, -134.675, 115.255, 747.766],
+            [-144.274, 110.767, 742.987, -202.378, -226.398, 748.721],
+            [60.079, -311.742, 902.954, -199.842, -241.654, 758.239],
+            [120.020, 33.532, 906.703, 58.265, -302.707, 906.692],
+        ];
+        let scores = vec![0.99999997, 0.99999994, 0.99999991, 0.99999958];
+        let (e, err) = solve_height_only_scored(&sample, segments_mm, scores);
+        assert_close(&e, &err, 0.3, None);
+    }
+
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow
     /// 587 x 463 mm bin two metres away, its thin rim a few pixels wide, and the shipped
     /// network's four segments on that view. A plane step of the refinement under the

@@ -579,11 +579,23 @@ fn face_band(dz: &[f64], tol: f64) -> (f64, f64) {
     (lo, hi)
 }
 
-/// Angular sectors (of `SECTORS`) around the outline's centre that hold a point.
+/// Points count for [`sectors_hit`] only this far out from the outline's centre, as a
+/// fraction of the half sizes (the larger of `|x| / half_l` and `|y| / half_w`): contents
+/// filling the bin's inner part meet every sector around the centre, as the rim does. (The rim
+/// lies near 1. Chosen on the validation twins, height only: 0.6, 0.7 and 0.8 gave the same
+/// figures on the tall-clutter, close and flange twins; 0.5 lost the tall-clutter view the rule
+/// is for.)
+const SECTOR_OUTER: f64 = 0.7;
+
+/// Angular sectors (of `SECTORS`) around the outline's centre that hold a point of the
+/// outline's outer part ([`SECTOR_OUTER`]).
 fn sectors_hit<'a>(points: impl Iterator<Item = &'a Vector3<f64>>, geo: &Geometry) -> usize {
     const SECTORS: usize = 64;
     let mut on = [false; SECTORS];
     for p in points {
+        if (p.x / geo.half_l).abs().max((p.y / geo.half_w).abs()) < SECTOR_OUTER {
+            continue;
+        }
         let a = (p.y / geo.half_w).atan2(p.x / geo.half_l);
         let k = ((a + std::f64::consts::PI) / std::f64::consts::TAU * SECTORS as f64) as usize;
         on[k.min(SECTORS - 1)] = true;
@@ -593,7 +605,8 @@ fn sectors_hit<'a>(points: impl Iterator<Item = &'a Vector3<f64>>, geo: &Geometr
 
 /// Of two or more distinct levels among the heights `dz` of `points` (bin frame), the index
 /// of the rim's top face: the topmost level that runs around the outline like the largest
-/// level (in at least half its sectors; clutter above the rim does not). A flange or ledge a
+/// level (in at least half its sectors of the outline's outer part; clutter above the rim, in
+/// a few sectors or filling the bin's inner part, does not). A flange or ledge a
 /// few mm below the rim holds more points than the rim's thin top, and takes the plane onto
 /// itself or between the two. `None` with fewer than two levels.
 fn topmost_level(
@@ -2013,6 +2026,34 @@ mod tests {
         let dz: Vec<f64> = ring.iter().map(|p| p.z).collect();
         let (lo, hi) = topmost_face_band(&ring, &dz, &geo, 5.0);
         assert!(lo <= 0.0 && hi > 0.0, "{lo} {hi}");
+    }
+
+    #[test]
+    fn contents_filling_the_bin_just_above_the_rim_are_not_its_face() {
+        let geo = geo();
+        let mut ring = outline(&geo, 0.0, 600);
+        // Box tops 6 mm above the rim over the bin's inner 60% (a grid of 25 x 20 points,
+        // fewer than the rim's): every angular sector around the centre holds some, as the
+        // rim's do.
+        for i in 0..25 {
+            for j in 0..20 {
+                let (u, v) = (i as f64 / 24.0 - 0.5, j as f64 / 19.0 - 0.5);
+                ring.push(Vector3::new(
+                    1.2 * u * geo.half_l,
+                    1.2 * v * geo.half_w,
+                    6.0,
+                ));
+            }
+        }
+        let dz: Vec<f64> = ring.iter().map(|p| p.z).collect();
+        let (lo, hi) = topmost_face_band(&ring, &dz, &geo, 5.0);
+        assert!(lo <= 0.0 && hi > 0.0 && hi < 6.0, "{lo} {hi}");
+        // The same tops reaching the rim all around are its face (a flange's rim above it).
+        let mut up = outline(&geo, 0.0, 400);
+        up.extend(outline(&geo, 6.0, 200));
+        let dz: Vec<f64> = up.iter().map(|p| p.z).collect();
+        let (lo, hi) = topmost_face_band(&up, &dz, &geo, 5.0);
+        assert!(lo > 0.0 && lo < 6.0 && hi >= 6.0, "{lo} {hi}");
     }
 
     #[test]
