@@ -642,11 +642,13 @@ pub fn draw_comparison(
                 segments_mm: gt_segments_mm,
                 color: Rgb::GREEN,
                 thickness: 2,
+                label: "TRUE EDGES",
             },
             Overlay {
                 segments_mm: &top4,
                 color: Rgb::MAGENTA,
                 thickness: 1,
+                label: "4 BEST SEGMENTS",
             },
         ],
         caption,

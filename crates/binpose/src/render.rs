@@ -44,6 +44,8 @@ pub struct Overlay<'a> {
     pub color: Rgb,
     /// Pen width in pixels.
     pub thickness: usize,
+    /// What the lines are, for the legend in the caption bar (empty: not in the legend).
+    pub label: &'a str,
 }
 
 /// The scan's depth image (turbo colours, missing points black) with overlays projected
@@ -83,7 +85,32 @@ pub fn draw_scan(
             }
         }
     }
-    img.text(2, (h * scale + 4) as i64, caption, Rgb::WHITE, 1);
+    let y = (h * scale + 4) as i64;
+    img.text(2, y, caption, Rgb::WHITE, 1);
+    // The legend, right-aligned after the caption: a swatch and the label in each colour.
+    const SWATCH: usize = 10;
+    let labelled: Vec<&Overlay<'_>> = overlays.iter().filter(|o| !o.label.is_empty()).collect();
+    let width: usize = labelled
+        .iter()
+        .map(|o| SWATCH + 3 + RgbImage::text_width(o.label, 1) + 8)
+        .sum();
+    let start = RgbImage::text_width(caption, 1) + 2 + 12;
+    if !labelled.is_empty() && start + width <= img.width() {
+        let mut x = (img.width() - width) as i64;
+        for o in labelled {
+            img.line(
+                x as f64,
+                (y + 3) as f64,
+                (x + SWATCH as i64) as f64,
+                (y + 3) as f64,
+                o.color,
+                o.thickness.max(2),
+            );
+            x += SWATCH as i64 + 3;
+            img.text(x, y, o.label, o.color, 1);
+            x += (RgbImage::text_width(o.label, 1) + 8) as i64;
+        }
+    }
     Ok(img)
 }
 
@@ -99,4 +126,53 @@ pub fn write_scene_ply(
     };
     bin_cloud::ply::write_ply(path, cloud, None, segments_mm, &opts)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 64 x 48 plane 1 m away seen by a pinhole camera (f = 60 px).
+    fn plane_cloud() -> StructuredCloud {
+        let (w, h) = (64usize, 48usize);
+        let points = (0..w * h)
+            .map(|i| {
+                let (u, v) = ((i % w) as f32, (i / w) as f32);
+                let z = 1000.0;
+                [(u - 32.0) * z / 60.0, (v - 24.0) * z / 60.0, z]
+            })
+            .collect();
+        StructuredCloud::new(w, h, points).unwrap()
+    }
+
+    /// Pixels of `color` in the caption bar below the depth image.
+    fn in_caption_bar(img: &RgbImage, cloud_height: usize, scale: usize, color: Rgb) -> usize {
+        (cloud_height * scale..img.height())
+            .flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get(x, y) == Some(color))
+            .count()
+    }
+
+    #[test]
+    fn the_caption_bar_names_each_overlay_in_its_colour() {
+        let cloud = plane_cloud();
+        let seg = [[-100.0, 0.0, 1000.0, 100.0, 0.0, 1000.0]];
+        let overlay = |label| Overlay {
+            segments_mm: &seg,
+            color: Rgb::YELLOW,
+            thickness: 1,
+            label,
+        };
+        let scale = 640 / 64;
+        let with = draw_scan(&cloud, &[overlay("BIN")], "A").unwrap();
+        assert!(in_caption_bar(&with, 48, scale, Rgb::YELLOW) > 20);
+        // An overlay without a label is drawn but not in the legend.
+        let without = draw_scan(&cloud, &[overlay("")], "A").unwrap();
+        assert_eq!(in_caption_bar(&without, 48, scale, Rgb::YELLOW), 0);
+        assert!(
+            (0..48 * scale)
+                .any(|y| (0..without.width()).any(|x| without.get(x, y) == Some(Rgb::YELLOW))),
+            "the segment is drawn"
+        );
+    }
 }

@@ -313,6 +313,7 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
     let mut good = 0;
     for (k, entry) in list["scans"].as_array().unwrap().iter().enumerate() {
         let json2 = dir.path().join(format!("height_only_{k}.json"));
+        let ply2 = dir.path().join(format!("height_only_{k}.ply"));
         let height = format!("{}", entry["bin_height_mm"].as_f64().unwrap());
         let path = scans.join(entry["scan"].as_str().unwrap());
         run_ok(&[
@@ -322,10 +323,20 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
             &height,
             "--json",
             json2.to_str().unwrap(),
+            "--ply",
+            ply2.to_str().unwrap(),
         ]);
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
         assert_eq!(v["top_source"]["kind"], "scan", "{v}");
+        // The pictures draw the bin with the top measured: the four segments and the box's
+        // twelve edges.
+        let ply_text = std::fs::read(&ply2).unwrap();
+        assert!(
+            ply_text.windows(15).any(|w| w == b"element edge 16"),
+            "scan {k}: {}",
+            String::from_utf8_lossy(&ply_text[..ply_text.len().min(400)])
+        );
         let (d, angle) = pose_error(&v, &entry["transform"]);
         let right = d < 10.0 && angle < 1.0;
         assert!(

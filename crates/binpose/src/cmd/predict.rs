@@ -45,10 +45,13 @@ pub struct PredictArgs {
     /// Write the result as JSON (a folder in batch mode).
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Draw segments and the projected bin box on the depth image (a folder in batch mode).
+    /// Draw the network's four best segments (magenta) and the bin's box at the pose (yellow;
+    /// with the height alone, of the top measured on the scan) on the depth image, with a
+    /// legend (a folder in batch mode).
     #[arg(long)]
     pub png: Option<PathBuf>,
-    /// Write the cloud with segments and box edges as PLY (a folder in batch mode).
+    /// Write the cloud with the four best segments and the box's edges as PLY (a folder in
+    /// batch mode).
     #[arg(long)]
     pub ply: Option<PathBuf>,
     /// Network passes: 1 (the whole scan) or 2 (then again on the crop around the first
@@ -249,7 +252,11 @@ fn predict_one(
         )?;
     }
     let top4: Vec<[f64; 6]> = dets.segments_mm.iter().take(4).copied().collect();
-    let box_edges = bin_box_edges_mm(&estimate.pose, size);
+    // The box of the top the pose used: the given one, or the one measured on the scan when
+    // only the height was given.
+    let box_edges = BinSize::new(size.height_mm, estimate.top_mm.or(size.top_mm))
+        .map(|drawn| bin_box_edges_mm(&estimate.pose, &drawn))
+        .unwrap_or_default();
     if let Some(path) = output_path(&args.png, batch_stem, "png") {
         let caption = format!(
             "{} solver, residual {:.1} mm",
@@ -263,11 +270,13 @@ fn predict_one(
                     segments_mm: &box_edges,
                     color: Rgb::YELLOW,
                     thickness: 1,
+                    label: "BIN AT THE POSE",
                 },
                 Overlay {
                     segments_mm: &top4,
                     color: Rgb::MAGENTA,
                     thickness: 2,
+                    label: "4 BEST SEGMENTS",
                 },
             ],
             &caption,
