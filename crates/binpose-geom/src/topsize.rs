@@ -956,11 +956,15 @@ pub fn refine_pose_free_size_with(
         if !retry(&best) {
             break;
         }
-        let scaled = BinDimensions::new(
+        // (A scaled guess past the plausible sides is skipped: an error here would throw away
+        // the fit found.)
+        let Ok(scaled) = BinDimensions::new(
             guess.length_mm * factor,
             guess.width_mm * factor,
             guess.height_mm,
-        )?;
+        ) else {
+            continue;
+        };
         let rounds = refine_pose(&fine, initial, &scaled, &quick)
             .and_then(|st| measure_rounds(&pts, &coarse, st, &scaled, &measured_cfg));
         if let Ok(t) = rounds {

@@ -743,3 +743,18 @@ fn contents_above_the_rim_are_not_the_top() {
         assert!(out.fit.coverage > 0.9, "trial {trial}: {:?}", out.fit);
     }
 }
+
+/// A guess near the largest or the smallest plausible side: the retries of a weak fit scale
+/// it (the grown or the shrunk guess past the limit), and a scaled guess that is no bin is
+/// skipped, not an error that throws away the fit found.
+#[test]
+fn a_guess_near_the_plausible_limits_still_gives_a_fit() {
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 3.0, true, 5);
+    let cfg = RefineConfig::default();
+    for guess in [[600.0, 10.5], [600.0, 4900.0], [4800.0, 400.0]] {
+        let g = BinDimensions::new(guess[0], guess[1], 250.0).unwrap();
+        let out = refine_pose_free_size(&pts, 0, &gt, &g, &cfg);
+        assert!(out.is_ok(), "{guess:?}: {out:?}");
+    }
+}
