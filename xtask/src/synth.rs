@@ -545,28 +545,30 @@ mod tests {
         assert_close(&e, &err, 0.3, Some(([710.3, 349.9], 5.0)));
     }
 
-    /// View 11 of scene 0 of the tall-clutter set's five-scene validation twin: a 385 x 285 mm
-    /// bin seen 24 degrees off its axis, boxes standing above its rim, and the shipped
-    /// network's four segments on that view. Their guessed top is 342 x 262 mm: under it the
-    /// posed outline lies inside the rim, over the boxes, and every measurement from it (and
-    /// from the guess shrunk) ended on them (258 x 73 mm, 10.8 cm and 18.8 degrees off). From
-    /// the guess grown by [`binpose_geom::topsize::GROWN_GUESS`] the outline lies on the rim
-    /// and both axes measure the bin's.
+    /// View 2 of scene 0 of the tall-clutter set's five-scene validation twin: a 385 x 285 mm
+    /// bin seen 27 degrees off its axis, boxes standing above its rim, and the shipped
+    /// network's four segments on that view. Their guessed top is short: under it the posed
+    /// outline lies inside the rim, over the boxes, and every measurement from it (and from
+    /// the guess shrunk) ended on them (376 x 253 mm, 6.1 cm and 17.8 degrees off). From the
+    /// guess grown by [`binpose_geom::topsize::GROWN_GUESS`] the outline lies on the rim and
+    /// both axes measure the bin's. (Without the grown guess this view stays wrong with the
+    /// outer sectors of the next test's rule; view 11, 10.8 cm off before either, is right
+    /// with either.)
     #[test]
     fn a_guess_too_short_among_tall_clutter_grows_onto_the_rim() {
         let mut config = SynthConfig::for_size(516, 386);
         Stress::TallClutter.apply(&mut config);
         let seeds = (Stress::TallClutter.val_seed(), Stress::TallClutter.seed());
-        let sample = val_scene_view(config, 5, seeds, 0, 11);
+        let sample = val_scene_view(config, 5, seeds, 0, 2);
         let segments_mm = vec![
-            [241.155, 42.346, 1053.486, -0.243, -175.216, 981.089],
-            [-7.780, -171.532, 981.144, -154.984, 15.107, 898.310],
-            [92.312, 239.403, 963.585, -153.604, 17.904, 896.840],
-            [243.681, 44.766, 1054.845, 100.144, 236.004, 964.652],
+            [163.673, 9.074, 1476.380, 4.358, 156.225, 1550.230],
+            [162.083, 19.841, 1475.700, -24.066, -245.713, 1591.531],
+            [-0.060, 159.950, 1546.140, -183.171, -99.450, 1669.337],
+            [-25.938, -239.696, 1584.341, -182.105, -96.005, 1671.247],
         ];
-        let scores = vec![1.0, 1.0, 1.0, 0.99999991];
+        let scores = vec![1.0, 1.0, 1.0, 0.99999997];
         let (e, err) = solve_height_only_scored(&sample, segments_mm, scores);
-        assert_close(&e, &err, 0.3, Some(([384.75, 285.1], 4.0)));
+        assert_close(&e, &err, 0.3, Some(([384.75, 285.1], 6.0)));
         assert!(e.reliable, "fit {:?}", e.fit);
     }
 
@@ -591,7 +593,7 @@ mod tests {
         ];
         let scores = vec![0.99999997, 0.99999994, 0.99999991, 0.99999958];
         let (e, err) = solve_height_only_scored(&sample, segments_mm, scores);
-        assert_close(&e, &err, 0.3, None);
+        assert_close(&e, &err, 0.3, Some(([384.75, 285.1], 4.0)));
     }
 
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow

@@ -870,8 +870,8 @@ pub fn refine_pose_free_size(
 /// Options of [`refine_pose_free_size_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FreeSizeOptions {
-    /// Run the rounds again from the start as it is and from a shrunk guess when the fit is
-    /// weak (see the module docs). A caller with several starts can leave them to the case
+    /// Run the rounds again from the start as it is and from a shrunk and a grown guess when
+    /// the fit is weak (see the module docs). A caller with several starts can leave them to the case
     /// where the best of its starts is weak.
     pub retry_weak: bool,
     /// End with [`take_off_ledge`]: a fit on a flange below the rim taken onto the rim.
@@ -931,7 +931,8 @@ pub fn refine_pose_free_size_with(
     // full-resolution refits of each beginning changed no validation figure and turned one
     // dark stress view 1.6 cm off into a pose flagged reliable, at a score of 0.701.)
     let mut best = measure_rounds(&pts, &coarse, start, guess, &measured_cfg)?;
-    // When that fit is weak, two more beginnings, each taken when it `replaces` the result:
+    // When that fit is weak, up to three more beginnings (each only while the fit is still
+    // weak), each taken when it `replaces` the result:
     // 1. the start measured as it is: refined under a wrong top, a start a centimetre off can
     //    slide a decimetre away before the first measurement;
     let retry = |best: &Round| opts.retry_weak && cfg.is_weak(&best.0.fit);
@@ -950,8 +951,9 @@ pub fn refine_pose_free_size_with(
     //    the faces of contents standing above it cross the plane band, and the top settles on
     //    the contents (the plane tilted onto their tops); a grown one's sides lie on the rim.
     // Each taken only with both axes measured: an axis not measured would keep the scaled
-    // guess (the guess is all there is along a side out of view, and a shorter one scores
-    // higher there for covering more of the outline in view).
+    // guess (the guess is all there is along a side out of view), and scores say nothing
+    // between tops that differ along such an axis (a shorter one scores higher for covering
+    // more of the outline in view, a longer one lower for the outline out of view).
     for factor in [SHRUNK_GUESS, GROWN_GUESS] {
         if !retry(&best) {
             break;

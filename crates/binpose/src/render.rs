@@ -55,10 +55,25 @@ pub fn draw_scan(
     overlays: &[Overlay<'_>],
     caption: &str,
 ) -> Result<RgbImage> {
+    const BAR: usize = 14;
+    const SWATCH: usize = 10;
     let (w, h) = (cloud.width(), cloud.height());
     let (depth, _) = depth_image(cloud.points(), w, h)?;
     let scale = (640 / w.max(1)).max(1);
-    let mut img = RgbImage::new(w * scale, h * scale + 14, Rgb::BLACK)?;
+    let cam = Pinhole::fit(cloud.points(), w, h).map(|c| c.scaled(scale as f64, scale as f64));
+    // The legend: a swatch and the label of each overlay with lines drawn, in its colour
+    // (none without a camera: nothing is drawn then), right-aligned after the caption, or on a
+    // line of its own below it when the image is too narrow for both.
+    let labelled: Vec<&Overlay<'_>> = overlays
+        .iter()
+        .filter(|o| cam.is_some() && !o.label.is_empty() && !o.segments_mm.is_empty())
+        .collect();
+    let item = |o: &Overlay<'_>| SWATCH + 3 + RgbImage::text_width(o.label, 1) + 8;
+    let legend: usize = labelled.iter().map(|o| item(o)).sum();
+    let width = w * scale;
+    let beside = RgbImage::text_width(caption, 1) + 2 + 12 + legend <= width;
+    let rows = if labelled.is_empty() || beside { 1 } else { 2 };
+    let mut img = RgbImage::new(width, h * scale + BAR * rows, Rgb::BLACK)?;
     for y in 0..h {
         for x in 0..w {
             if let Some(c) = depth.get(x, y) {
@@ -72,8 +87,7 @@ pub fn draw_scan(
             }
         }
     }
-    if let Some(cam) = Pinhole::fit(cloud.points(), w, h) {
-        let cam = cam.scaled(scale as f64, scale as f64);
+    if let Some(cam) = &cam {
         for o in overlays {
             for s in o.segments_mm {
                 if let (Some(a), Some(b)) = (
@@ -87,29 +101,14 @@ pub fn draw_scan(
     }
     let y = (h * scale + 4) as i64;
     img.text(2, y, caption, Rgb::WHITE, 1);
-    // The legend, right-aligned after the caption: a swatch and the label in each colour.
-    const SWATCH: usize = 10;
-    let labelled: Vec<&Overlay<'_>> = overlays.iter().filter(|o| !o.label.is_empty()).collect();
-    let width: usize = labelled
-        .iter()
-        .map(|o| SWATCH + 3 + RgbImage::text_width(o.label, 1) + 8)
-        .sum();
-    let start = RgbImage::text_width(caption, 1) + 2 + 12;
-    if !labelled.is_empty() && start + width <= img.width() {
-        let mut x = (img.width() - width) as i64;
-        for o in labelled {
-            img.line(
-                x as f64,
-                (y + 3) as f64,
-                (x + SWATCH as i64) as f64,
-                (y + 3) as f64,
-                o.color,
-                o.thickness.max(2),
-            );
-            x += SWATCH as i64 + 3;
-            img.text(x, y, o.label, o.color, 1);
-            x += (RgbImage::text_width(o.label, 1) + 8) as i64;
-        }
+    let y = y + (BAR * (rows - 1)) as i64;
+    let mut x = width.saturating_sub(legend) as i64;
+    for o in labelled {
+        let mid = (y + 3) as f64;
+        let end = (x + SWATCH as i64) as f64;
+        img.line(x as f64, mid, end, mid, o.color, o.thickness.max(2));
+        img.text(x + SWATCH as i64 + 3, y, o.label, o.color, 1);
+        x += item(o) as i64;
     }
     Ok(img)
 }
@@ -132,47 +131,82 @@ pub fn write_scene_ply(
 mod tests {
     use super::*;
 
-    /// A 64 x 48 plane 1 m away seen by a pinhole camera (f = 60 px).
-    fn plane_cloud() -> StructuredCloud {
-        let (w, h) = (64usize, 48usize);
+    /// A `w` x `h` plane 1 m away seen by a pinhole camera (f = `w` px).
+    fn plane_cloud(w: usize, h: usize) -> StructuredCloud {
+        let f = w as f32;
         let points = (0..w * h)
             .map(|i| {
                 let (u, v) = ((i % w) as f32, (i / w) as f32);
                 let z = 1000.0;
-                [(u - 32.0) * z / 60.0, (v - 24.0) * z / 60.0, z]
+                [
+                    (u - w as f32 / 2.0) * z / f,
+                    (v - h as f32 / 2.0) * z / f,
+                    z,
+                ]
             })
             .collect();
         StructuredCloud::new(w, h, points).unwrap()
     }
 
-    /// Pixels of `color` in the caption bar below the depth image.
-    fn in_caption_bar(img: &RgbImage, cloud_height: usize, scale: usize, color: Rgb) -> usize {
-        (cloud_height * scale..img.height())
-            .flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+    /// Pixels of `color` in the rows `rows` of the image.
+    fn count(img: &RgbImage, rows: std::ops::Range<usize>, color: Rgb) -> usize {
+        rows.flat_map(|y| (0..img.width()).map(move |x| (x, y)))
             .filter(|&(x, y)| img.get(x, y) == Some(color))
             .count()
     }
 
     #[test]
     fn the_caption_bar_names_each_overlay_in_its_colour() {
-        let cloud = plane_cloud();
+        let (w, h) = (64, 48);
+        let cloud = plane_cloud(w, h);
         let seg = [[-100.0, 0.0, 1000.0, 100.0, 0.0, 1000.0]];
-        let overlay = |label| Overlay {
-            segments_mm: &seg,
+        let overlay = |segments_mm, label| Overlay {
+            segments_mm,
             color: Rgb::YELLOW,
             thickness: 1,
             label,
         };
-        let scale = 640 / 64;
-        let with = draw_scan(&cloud, &[overlay("BIN")], "A").unwrap();
-        assert!(in_caption_bar(&with, 48, scale, Rgb::YELLOW) > 20);
-        // An overlay without a label is drawn but not in the legend.
-        let without = draw_scan(&cloud, &[overlay("")], "A").unwrap();
-        assert_eq!(in_caption_bar(&without, 48, scale, Rgb::YELLOW), 0);
+        let top = h * (640 / w);
+        let with = draw_scan(&cloud, &[overlay(&seg, "BIN")], "A").unwrap();
+        assert_eq!(with.height(), top + 14);
+        assert!(count(&with, top..with.height(), Rgb::YELLOW) > 20);
         assert!(
-            (0..48 * scale)
-                .any(|y| (0..without.width()).any(|x| without.get(x, y) == Some(Rgb::YELLOW))),
+            count(&with, 0..top, Rgb::YELLOW) > 0,
             "the segment is drawn"
         );
+        // An overlay without a label, or without lines, is not in the legend.
+        for (segs, label) in [(&seg[..], ""), (&[][..], "BIN")] {
+            let img = draw_scan(&cloud, &[overlay(segs, label)], "A").unwrap();
+            assert_eq!(count(&img, top..img.height(), Rgb::YELLOW), 0, "{label:?}");
+        }
+    }
+
+    #[test]
+    fn a_narrow_picture_puts_the_legend_on_a_line_of_its_own() {
+        // 400 px wide (not upscaled): a long caption leaves no room beside it.
+        let (w, h) = (400, 30);
+        let cloud = plane_cloud(w, h);
+        let seg = [[-100.0, 0.0, 1000.0, 100.0, 0.0, 1000.0]];
+        let overlays = [
+            Overlay {
+                segments_mm: &seg,
+                color: Rgb::YELLOW,
+                thickness: 1,
+                label: "BIN AT THE POSE",
+            },
+            Overlay {
+                segments_mm: &seg,
+                color: Rgb::MAGENTA,
+                thickness: 1,
+                label: "4 BEST SEGMENTS",
+            },
+        ];
+        let caption = "REFINED SOLVER, RESIDUAL 1.0 MM, A LONG CAPTION";
+        let img = draw_scan(&cloud, &overlays, caption).unwrap();
+        assert_eq!((img.width(), img.height()), (w, h + 28));
+        for color in [Rgb::YELLOW, Rgb::MAGENTA] {
+            assert_eq!(count(&img, h..h + 14, color), 0);
+            assert!(count(&img, h + 14..h + 28, color) > 20);
+        }
     }
 }

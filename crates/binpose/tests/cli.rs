@@ -333,7 +333,7 @@ fn predict_with_the_shipped_model_writes_json_png_and_ply() {
         // twelve edges.
         let ply_text = std::fs::read(&ply2).unwrap();
         assert!(
-            ply_text.windows(15).any(|w| w == b"element edge 16"),
+            ply_text.windows(16).any(|w| w == b"element edge 16\n"),
             "scan {k}: {}",
             String::from_utf8_lossy(&ply_text[..ply_text.len().min(400)])
         );

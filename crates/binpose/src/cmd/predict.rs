@@ -46,8 +46,8 @@ pub struct PredictArgs {
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// Draw the network's four best segments (magenta) and the bin's box at the pose (yellow;
-    /// with the height alone, of the top measured on the scan) on the depth image, with a
-    /// legend (a folder in batch mode).
+    /// of the top the pose used, `top_mm` in the JSON: with the height alone, the one measured
+    /// on the scan) on the depth image, with a legend (a folder in batch mode).
     #[arg(long)]
     pub png: Option<PathBuf>,
     /// Write the cloud with the four best segments and the box's edges as PLY (a folder in
@@ -252,8 +252,8 @@ fn predict_one(
         )?;
     }
     let top4: Vec<[f64; 6]> = dets.segments_mm.iter().take(4).copied().collect();
-    // The box of the top the pose used: the given one, or the one measured on the scan when
-    // only the height was given.
+    // The box of the top the pose used (`top_mm` in the JSON: given, measured on the scan or
+    // the segments'), else of the given top.
     let box_edges = BinSize::new(size.height_mm, estimate.top_mm.or(size.top_mm))
         .map(|drawn| bin_box_edges_mm(&estimate.pose, &drawn))
         .unwrap_or_default();
