@@ -579,21 +579,41 @@ fn face_band(dz: &[f64], tol: f64) -> (f64, f64) {
     (lo, hi)
 }
 
-/// Points count for [`sectors_hit`] only this far out from the outline's centre, as a
-/// fraction of the half sizes (the larger of `|x| / half_l` and `|y| / half_w`): contents
-/// filling the bin's inner part meet every sector around the centre, as the rim does. (The rim
-/// lies near 1. Chosen on the validation twins, height only: 0.6, 0.7 and 0.8 gave the same
-/// figures on the tall-clutter, close and flange twins; 0.5 lost the tall-clutter view the rule
-/// is for.)
-const SECTOR_OUTER: f64 = 0.7;
+/// The outline's outer part for [`sectors_hit`]: a point counts when it lies within this
+/// fraction of the half size of a side (or beyond it), and at least [`LEDGE_REACH_MM`] deep
+/// (a flange's rim inside the posed outline of a small bin): contents filling the bin's inner
+/// part meet every sector around the centre, as the rim does. (The rim lies at the outline.
+/// Chosen on the validation twins, height only: 0.2, 0.3 and 0.4 of the half size gave the
+/// same figures on the tall-clutter, close and flange twins; 0.5 lost the tall-clutter view
+/// the rule is for.)
+const SECTOR_OUTER_DEPTH: f64 = 0.3;
 
-/// Angular sectors (of `SECTORS`) around the outline's centre that hold a point of the
-/// outline's outer part ([`SECTOR_OUTER`]).
-fn sectors_hit<'a>(points: impl Iterator<Item = &'a Vector3<f64>>, geo: &Geometry) -> usize {
-    const SECTORS: usize = 64;
+/// Angular sectors around the outline's centre.
+const SECTORS: usize = 64;
+
+/// Fewest of the largest level's [`SECTORS`] in the outline's outer part for
+/// [`topmost_level`] to count sectors there (45 degrees): with fewer (a posed outline much
+/// larger than the bin puts the rim inside the outer part) every point counts, as before the
+/// outer part was taken.
+const MIN_OUTER_SECTORS: usize = SECTORS / 8;
+
+/// Whether a bin-frame point lies in the outline's outer part ([`SECTOR_OUTER_DEPTH`]).
+fn in_outer_part(p: &Vector3<f64>, geo: &Geometry) -> bool {
+    let near =
+        |v: f64, half: f64| half - v.abs() <= (SECTOR_OUTER_DEPTH * half).max(LEDGE_REACH_MM);
+    near(p.x, geo.half_l) || near(p.y, geo.half_w)
+}
+
+/// Angular sectors (of [`SECTORS`]) around the outline's centre that hold a point (with
+/// `outer`, a point of the outline's outer part, [`in_outer_part`]).
+fn sectors_hit<'a>(
+    points: impl Iterator<Item = &'a Vector3<f64>>,
+    geo: &Geometry,
+    outer: bool,
+) -> usize {
     let mut on = [false; SECTORS];
     for p in points {
-        if (p.x / geo.half_l).abs().max((p.y / geo.half_w).abs()) < SECTOR_OUTER {
+        if outer && !in_outer_part(p, geo) {
             continue;
         }
         let a = (p.y / geo.half_w).atan2(p.x / geo.half_l);
@@ -606,7 +626,8 @@ fn sectors_hit<'a>(points: impl Iterator<Item = &'a Vector3<f64>>, geo: &Geometr
 /// Of two or more distinct levels among the heights `dz` of `points` (bin frame), the index
 /// of the rim's top face: the topmost level that runs around the outline like the largest
 /// level (in at least half its sectors of the outline's outer part; clutter above the rim, in
-/// a few sectors or filling the bin's inner part, does not). A flange or ledge a
+/// a few sectors or filling the bin's inner part, does not; when the largest level has fewer
+/// than [`MIN_OUTER_SECTORS`] there, in half its sectors of every point). A flange or ledge a
 /// few mm below the rim holds more points than the rim's thin top, and takes the plane onto
 /// itself or between the two. `None` with fewer than two levels.
 fn topmost_level(
@@ -618,7 +639,7 @@ fn topmost_level(
     if lv.len() < 2 {
         return None;
     }
-    let around = |c: f64| {
+    let around = |c: f64, outer: bool| {
         sectors_hit(
             points
                 .iter()
@@ -626,13 +647,15 @@ fn topmost_level(
                 .filter(|(_, z)| (**z - c).abs() <= 1.0)
                 .map(|(p, _)| p),
             geo,
+            outer,
         )
     };
     let main = lv.iter().max_by_key(|l| l.mass)?;
-    let main_sectors = around(main.centre);
+    let outer = around(main.centre, true) >= MIN_OUTER_SECTORS;
+    let main_sectors = around(main.centre, outer);
     (0..lv.len())
         .rev()
-        .find(|&i| lv[i].centre >= main.centre && 2 * around(lv[i].centre) >= main_sectors)
+        .find(|&i| lv[i].centre >= main.centre && 2 * around(lv[i].centre, outer) >= main_sectors)
 }
 
 /// The height (mm, above `plane`) of the rim's top face ([`topmost_level`]) on the posed
@@ -2054,6 +2077,26 @@ mod tests {
         let dz: Vec<f64> = up.iter().map(|p| p.z).collect();
         let (lo, hi) = topmost_face_band(&up, &dz, &geo, 5.0);
         assert!(lo > 0.0 && lo < 6.0 && hi >= 6.0, "{lo} {hi}");
+    }
+
+    #[test]
+    fn a_rim_well_inside_a_posed_outline_too_large_is_still_its_face() {
+        let geo = geo();
+        // The rim at 0.6 of the posed half sizes (an outline two thirds too large), none of it
+        // in the outline's outer part, and a box top 4 mm above it in two sectors.
+        let small = Geometry {
+            half_l: 0.6 * geo.half_l,
+            half_w: 0.6 * geo.half_w,
+            ..geo
+        };
+        let mut ring = outline(&small, 0.0, 400);
+        for i in 0..300 {
+            let f = i as f64 / 300.0;
+            ring.push(Vector3::new(150.0 + 20.0 * f, -10.0 + 20.0 * f, 4.0));
+        }
+        let dz: Vec<f64> = ring.iter().map(|p| p.z).collect();
+        let (lo, hi) = topmost_face_band(&ring, &dz, &geo, 5.0);
+        assert!(lo <= 0.0 && hi > 0.0 && hi < 4.0, "{lo} {hi}");
     }
 
     #[test]
