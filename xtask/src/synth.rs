@@ -322,12 +322,18 @@ mod tests {
             .expect("the view renders")
     }
 
-    /// View `view` of scene `scene` of a stress set's 15-scene validation twin (`xtask synth
-    /// --stress NAME --stress-val --val-scenes 15`), rendered in memory.
-    fn twin_view(stress: Stress, scene: usize, view: u32) -> bin_synth::SynthSample {
+    /// View `view` of scene `scene` of a stress set's validation twin of `val_scenes` scenes
+    /// (`xtask synth --stress NAME --stress-val --val-scenes N`), rendered in memory.
+    fn twin_view(
+        stress: Stress,
+        val_scenes: u32,
+        scene: usize,
+        view: u32,
+    ) -> bin_synth::SynthSample {
         let mut config = SynthConfig::for_size(516, 386);
         stress.apply(&mut config);
-        val_scene_view(config, 15, (stress.val_seed(), stress.seed()), scene, view)
+        let seeds = (stress.val_seed(), stress.seed());
+        val_scene_view(config, val_scenes, seeds, scene, view)
     }
 
     /// View `view` of scene `scene` of the default dataset's validation split rendered at
@@ -413,7 +419,7 @@ mod tests {
     /// found it).
     #[test]
     fn a_fit_sunk_onto_a_flange_is_taken_onto_the_rim() {
-        let sample = twin_view(Stress::Flange, 2, 5);
+        let sample = twin_view(Stress::Flange, 15, 2, 5);
         let segments_mm = vec![
             [203.879, -74.930, 1427.185, 62.687, 141.437, 1498.661],
             [208.812, -76.783, 1433.237, -82.982, -226.270, 1278.970],
@@ -453,7 +459,7 @@ mod tests {
     /// no rim.
     #[test]
     fn a_patch_facing_away_from_the_camera_is_not_the_rim() {
-        let sample = twin_view(Stress::Dark, 7, 16);
+        let sample = twin_view(Stress::Dark, 15, 7, 16);
         let segments_mm = vec![
             [472.620, 69.102, 978.995, 31.431, 369.773, 911.369],
             [475.244, 75.386, 978.216, 44.369, -354.506, 1181.164],
@@ -472,7 +478,7 @@ mod tests {
     /// measured along an axis ranks first (`FitRank`).
     #[test]
     fn a_measured_top_outranks_a_guessed_one() {
-        let sample = twin_view(Stress::Dark, 6, 2);
+        let sample = twin_view(Stress::Dark, 15, 6, 2);
         let segments_mm = vec![
             [397.155, -210.214, 1156.142, 211.805, 144.872, 1346.812],
             [371.995, -193.161, 1153.536, -197.755, -430.234, 1053.356],
@@ -492,7 +498,7 @@ mod tests {
     /// ends (`ledge_step` looks up to 20 mm), and the fit is taken off the ledge.
     #[test]
     fn a_rim_far_above_its_flange_is_the_top() {
-        let sample = twin_view(Stress::Dark, 3, 7);
+        let sample = twin_view(Stress::Dark, 15, 3, 7);
         let segments_mm = vec![
             [386.086, -325.860, 1373.550, -304.478, -321.189, 1406.769],
             [411.474, 289.311, 1350.916, -287.301, 298.891, 1393.101],
@@ -511,7 +517,7 @@ mod tests {
     /// ends (`ledge_step`), and the fit is taken off the ledge onto the rim.
     #[test]
     fn a_noisy_rim_a_step_above_its_flange_is_the_top() {
-        let sample = twin_view(Stress::Dark, 14, 1);
+        let sample = twin_view(Stress::Dark, 15, 14, 1);
         let segments_mm = vec![
             [485.444, 72.527, 1593.950, -328.506, 269.537, 1434.941],
             [372.027, -398.194, 1510.615, -421.958, -233.881, 1337.545],
@@ -530,10 +536,7 @@ mod tests {
     /// walls' thickness places it.
     #[test]
     fn a_rim_cut_by_the_frame_ends_at_its_inner_wall() {
-        let mut config = SynthConfig::for_size(516, 386);
-        Stress::Close.apply(&mut config);
-        let seeds = (Stress::Close.val_seed(), Stress::Close.seed());
-        let sample = val_scene_view(config, 5, seeds, 0, 4);
+        let sample = twin_view(Stress::Close, 5, 0, 4);
         let segments_mm = vec![
             [206.284, -170.827, 939.173, -112.735, -213.624, 881.333],
             [131.445, 400.682, 1075.578, -181.565, 367.940, 1011.049],
@@ -556,10 +559,7 @@ mod tests {
     /// with either.)
     #[test]
     fn a_guess_too_short_among_tall_clutter_grows_onto_the_rim() {
-        let mut config = SynthConfig::for_size(516, 386);
-        Stress::TallClutter.apply(&mut config);
-        let seeds = (Stress::TallClutter.val_seed(), Stress::TallClutter.seed());
-        let sample = val_scene_view(config, 5, seeds, 0, 2);
+        let sample = twin_view(Stress::TallClutter, 5, 0, 2);
         let segments_mm = vec![
             [163.673, 9.074, 1476.380, 4.358, 156.225, 1550.230],
             [162.083, 19.841, 1475.700, -24.066, -245.713, 1591.531],
@@ -581,10 +581,7 @@ mod tests {
     /// (`refine::topmost_level`); before, the fit ended 4.3 cm and 17.9 degrees off.
     #[test]
     fn boxes_just_above_the_rim_filling_the_bin_are_not_its_face() {
-        let mut config = SynthConfig::for_size(516, 386);
-        Stress::TallClutter.apply(&mut config);
-        let seeds = (Stress::TallClutter.val_seed(), Stress::TallClutter.seed());
-        let sample = val_scene_view(config, 5, seeds, 0, 8);
+        let sample = twin_view(Stress::TallClutter, 5, 0, 8);
         let segments_mm = vec![
             [124.090, 37.702, 898.229, -134.675, 115.255, 747.766],
             [-144.274, 110.767, 742.987, -202.378, -226.398, 748.721],

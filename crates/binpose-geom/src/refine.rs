@@ -651,8 +651,13 @@ fn topmost_level(
         )
     };
     let main = lv.iter().max_by_key(|l| l.mass)?;
-    let outer = around(main.centre, true) >= MIN_OUTER_SECTORS;
-    let main_sectors = around(main.centre, outer);
+    let outer_sectors = around(main.centre, true);
+    let outer = outer_sectors >= MIN_OUTER_SECTORS;
+    let main_sectors = if outer {
+        outer_sectors
+    } else {
+        around(main.centre, false)
+    };
     (0..lv.len())
         .rev()
         .find(|&i| lv[i].centre >= main.centre && 2 * around(lv[i].centre, outer) >= main_sectors)
