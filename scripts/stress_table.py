@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 METHODS = ["letr3d-paper", "letr3d-robust", "letr3d-refined", "classic", "classic-refined"]
-ORDER = ["close", "tall-clutter", "neighbour", "dark", "oblique", "flange", "draft", "rounded"]
+ORDER = ["close", "tall-clutter", "neighbour", "dark", "oblique", "flange", "draft", "rounded", "ideal"]
 
 
 def fmt(values):

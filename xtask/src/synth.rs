@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use bin_synth::{write_dataset, DatasetSpec, ExrCompression, SynthConfig};
+use bin_synth::{write_dataset, DatasetSpec, ExrCompression, SensorConfig, SynthConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `cargo xtask synth`.
@@ -81,6 +81,9 @@ pub enum Stress {
     Draft,
     /// Every bin's outer corners rounded, radius 20-40 mm.
     Rounded,
+    /// An ideal sensor, as another renderer's exact depth: no depth noise, no projector
+    /// shadows, no flying pixels, no dropouts or holes, no grazing limit.
+    Ideal,
 }
 
 impl Stress {
@@ -95,6 +98,7 @@ impl Stress {
             Stress::Flange => "flange",
             Stress::Draft => "draft",
             Stress::Rounded => "rounded",
+            Stress::Ideal => "ideal",
         }
     }
 
@@ -147,6 +151,7 @@ impl Stress {
                 c.construction.rounded_probability = 1.0;
                 c.construction.corner_radius_mm = Some((20.0, 40.0));
             }
+            Stress::Ideal => c.sensor = SensorConfig::ideal(),
         }
     }
 }
@@ -291,6 +296,27 @@ mod tests {
         seeds.dedup();
         assert_eq!(seeds.len(), n);
         assert_eq!(n, 2 * sets.len());
+    }
+
+    /// The ideal set's sensor drops next to nothing: a view of its twin misses at most 1% of
+    /// its pixels (rays that meet no solid: the scene's far edge, slivers between solids),
+    /// and fewer than the default sensor's view of the same scene (shadows, grazing angles,
+    /// blobs, dropouts).
+    #[test]
+    fn the_ideal_set_drops_next_to_nothing() {
+        let ideal = twin_view(Stress::Ideal, 5, 0, 0);
+        let n = ideal.cloud.points().len();
+        let missing = n - ideal.cloud.valid_count();
+        assert!(missing * 100 <= n, "{missing} of {n} missing");
+        let mut config = SynthConfig::for_size(516, 386);
+        config.sensor = SensorConfig::default();
+        let seeds = (Stress::Ideal.val_seed(), Stress::Ideal.seed());
+        let real = val_scene_view(config, 5, seeds, 0, 0);
+        let real_missing = n - real.cloud.valid_count();
+        assert!(
+            real_missing > 2 * missing,
+            "{real_missing} against {missing}"
+        );
     }
 
     /// View `view` of validation scene `scene` of a dataset of `val_scenes` such scenes (20
