@@ -389,13 +389,23 @@ mod tests {
         segments_mm: Vec<[f64; 6]>,
         scores: Vec<f64>,
     ) -> (binpose::pipeline::Estimate, pose_metrics::PoseErrors) {
+        solve_scored(sample, segments_mm, scores, None)
+    }
+
+    /// [`solve_height_only_scored`] with the user's `top` (length, width) when given.
+    fn solve_scored(
+        sample: &bin_synth::SynthSample,
+        segments_mm: Vec<[f64; 6]>,
+        scores: Vec<f64>,
+        top: Option<[f64; 2]>,
+    ) -> (binpose::pipeline::Estimate, pose_metrics::PoseErrors) {
         use binpose::pipeline::{solve, BinSize, Detections, SolverKind};
         let dets = Detections {
             scores,
             segments_mm,
         };
         let [_, _, h] = sample.truth.bin_dims_mm;
-        let size = BinSize::new(h, None).unwrap();
+        let size = BinSize::new(h, top).unwrap();
         let e = solve(&dets, &size, SolverKind::Refined, &sample.cloud).unwrap();
         let truth =
             binpose_geom::Pose::from_matrix4_row_major(&sample.truth.transform_bin_to_camera)
@@ -617,6 +627,30 @@ mod tests {
         let scores = vec![0.99999997, 0.99999994, 0.99999991, 0.99999958];
         let (e, err) = solve_height_only_scored(&sample, segments_mm, scores);
         assert_close(&e, &err, 0.3, Some(([384.75, 285.1], 4.0)));
+    }
+
+    /// View 4 of scene 1 of the ideal sensor's 15-scene validation twin: a 630 x 498 mm bin
+    /// seen from above, the frame cutting its near rim, and the shipped network's four
+    /// segments on that view, with a tape measure's top 10 mm too long and too wide. The given
+    /// top fits weakly everywhere; measured on the scan from it, the width is measured and the
+    /// place is right (fit score 0.90 under the measured top), but under the given length it
+    /// scores 0.39, below the given top turned 90 degrees (0.43, a third of its outline on
+    /// the rim), which was the result. The measured place is now judged by the better of its
+    /// fits, under the measured top and under the top it keeps.
+    #[test]
+    fn a_tape_measures_top_on_a_view_cut_by_the_frame_keeps_the_measured_place() {
+        let sample = twin_view(Stress::Ideal, 15, 1, 4);
+        let segments_mm = vec![
+            [333.246, -184.185, 1372.515, -126.425, -144.439, 1371.960],
+            [-125.874, -139.185, 1377.845, -63.880, 466.777, 1425.671],
+            [381.937, 441.091, 1409.991, -64.682, 468.018, 1431.948],
+            [338.133, -181.393, 1363.921, 389.180, 425.647, 1411.158],
+        ];
+        let scores = vec![1.0, 0.99999994, 0.99999994, 0.99999979];
+        let [l, w, _] = sample.truth.bin_dims_mm;
+        let top = [l + 10.0, w + 10.0];
+        let (e, err) = solve_scored(&sample, segments_mm, scores, Some(top));
+        assert_close(&e, &err, 0.3, None);
     }
 
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow

@@ -1285,10 +1285,17 @@ fn refine_from(
                         .chain(starts.iter().copied())
                         .map(|p| (p, bin))
                         .collect();
+                    // The measured place is judged by the better of its fits, under the
+                    // top the scan measured there (`MeasuredFit::free_score`) and under the
+                    // top it keeps: under the given sizes, a tape measure's, a right pose can
+                    // score below a wrong one (on the ideal sensor's validation twin, a 630 x
+                    // 498 mm bin given 10 mm too large, its rim cut by the frame: 0.39 at the
+                    // right place, 0.43 for the given top turned 90 degrees, 0.90 for the
+                    // measured top).
                     match (given, refine_measured(cloud, &from, &starts, Some(t), cfg)) {
-                        (Ok(g), Ok(m)) if m.0.fit.score <= g.fit.score => (g, t, TopSource::Given),
+                        (Ok(g), Ok(m)) if m.score() <= g.fit.score => (g, t, TopSource::Given),
                         (Ok(g), Err(_)) => (g, t, TopSource::Given),
-                        (_, Ok(m)) => m,
+                        (_, Ok(m)) => m.fit,
                         (Err(_), Err(e)) => return Err(e),
                     }
                 }
@@ -1308,7 +1315,7 @@ fn refine_from(
                 })
                 .collect::<Result<Vec<_>>>()?;
             match refine_measured(cloud, &from, &starts, None, cfg) {
-                Ok(m) => m,
+                Ok(m) => m.fit,
                 // No rim near any start (the measurement does not search): the guessed top
                 // with the quarter turns and the wide search of weak fits finds one first.
                 Err(e) => {
@@ -1316,7 +1323,7 @@ fn refine_from(
                     let Ok(found) = refine_known_size(cloud, starts.clone(), &bin, cfg) else {
                         return Err(e);
                     };
-                    refine_measured(cloud, &[(found.pose, bin)], &starts, None, cfg)?
+                    refine_measured(cloud, &[(found.pose, bin)], &starts, None, cfg)?.fit
                 }
             }
         }
@@ -1337,8 +1344,9 @@ fn refine_measured(
     starts: &[Pose],
     given: Option<[f64; 2]>,
     cfg: &RefineConfig,
-) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
+) -> Result<MeasuredFit> {
     let free = refine_free_size(cloud, from, given.is_some(), cfg)?;
+    let free_score = free.refinement.fit.score;
     // Both axes measured and a strong fit: the free-size fit ended with the refinement of this
     // top at full resolution, and that is the result. (Refining it again moves it by fractions
     // of a millimetre, and its quarter turn lays the measured length where the scan measured
@@ -1346,7 +1354,10 @@ fn refine_measured(
     if free.top.measured == [true, true] && !cfg.is_weak(&free.refinement.fit) {
         let top = [free.bin.length_mm, free.bin.width_mm];
         let measured = free.top.measured;
-        return Ok((free.refinement, top, TopSource::Scan { measured }));
+        return Ok(MeasuredFit {
+            fit: (free.refinement, top, TopSource::Scan { measured }),
+            free_score,
+        });
     }
     let mut measured = free.top.measured;
     let mut pose = free.refinement.pose;
@@ -1396,11 +1407,28 @@ fn refine_measured(
         (again, QuarterTurns::Not)
     };
     let r = refine_known_size_with(cloud, again, &bin, cfg, turns)?;
-    Ok((
-        r,
-        [bin.length_mm, bin.width_mm],
-        TopSource::Scan { measured },
-    ))
+    Ok(MeasuredFit {
+        fit: (
+            r,
+            [bin.length_mm, bin.width_mm],
+            TopSource::Scan { measured },
+        ),
+        free_score,
+    })
+}
+
+/// [`refine_measured`]'s result: the refinement, its top and the top's source, and the score
+/// of the free-size fit it came from (under the top the scan measured there).
+struct MeasuredFit {
+    fit: (binpose_geom::refine::Refinement, [f64; 2], TopSource),
+    free_score: f64,
+}
+
+impl MeasuredFit {
+    /// The better of the result's score and the free-size fit's.
+    fn score(&self) -> f64 {
+        self.fit.0.fit.score.max(self.free_score)
+    }
 }
 
 /// Height only (or a given top that fits weakly, `top_given`): the pose and the top refined
