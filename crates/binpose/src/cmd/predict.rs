@@ -143,7 +143,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
         let outs = [&args.json, &args.png, &args.ply];
         Outputs::check_all(outs.iter().filter_map(|p| p.as_deref()))?;
         let out = predict_one(&mut est, &args.scan, &size, &args, None)?;
-        print_prediction(&out)?;
+        print_prediction(&out, size.top_mm.is_some())?;
         return Ok(());
     }
     let scans = scans_in(&args.scan)?;
@@ -292,7 +292,9 @@ fn predict_one(
     Ok(out)
 }
 
-fn print_prediction(p: &Prediction) -> Result<()> {
+/// Prints a prediction for a person; `top_given`: the user gave the top (an axis the scan did
+/// not measure then keeps the given side).
+fn print_prediction(p: &Prediction, top_given: bool) -> Result<()> {
     if let Some(scan) = &p.scan {
         out!("scan {scan}")?;
     }
@@ -324,30 +326,7 @@ fn print_prediction(p: &Prediction) -> Result<()> {
         )?;
     }
     out!("solver {}  residual {:.2} mm", p.solver, p.residual_mm)?;
-    match (&p.top_mm, &p.top_source) {
-        (Some([l, w]), src) => {
-            let how = match src {
-                TopSource::Given => "given".to_string(),
-                TopSource::Scan { measured } => format!(
-                    "estimated on the scan (length {}, width {})",
-                    if measured[0] {
-                        "measured"
-                    } else {
-                        "not measured: a side out of view"
-                    },
-                    if measured[1] {
-                        "measured"
-                    } else {
-                        "not measured: a side out of view"
-                    }
-                ),
-                TopSource::Segments => "estimated from the segments".to_string(),
-                TopSource::Unknown => "unknown".to_string(),
-            };
-            out!("top {l:.1} x {w:.1} mm, {how}")?;
-        }
-        (None, _) => out!("top size unknown")?,
-    }
+    out!("{}", top_line(p.top_mm, p.top_source, top_given))?;
     match &p.fit {
         Some(f) => out!(
             "fit score {:.3}, coverage {:.2}: {}",
@@ -375,4 +354,65 @@ fn print_prediction(p: &Prediction) -> Result<()> {
         out!("note: {note}")?;
     }
     Ok(())
+}
+
+/// The text line of the top a pose used: its size and where it came from; `top_given`: the
+/// user gave a top (an axis the scan did not measure then keeps the given side).
+fn top_line(top_mm: Option<[f64; 2]>, src: TopSource, top_given: bool) -> String {
+    let Some([l, w]) = top_mm else {
+        return "top size unknown".to_string();
+    };
+    let how = match src {
+        TopSource::Given => "given".to_string(),
+        TopSource::Scan { measured } => {
+            let axis = |m: bool| match (m, top_given) {
+                (true, _) => "measured",
+                (false, true) => "given, not measured: a side out of view",
+                (false, false) => "not measured: a side out of view",
+            };
+            format!(
+                "{} (length {}, width {})",
+                if top_given {
+                    "measured on the scan from the given top"
+                } else {
+                    "estimated on the scan"
+                },
+                axis(measured[0]),
+                axis(measured[1])
+            )
+        }
+        TopSource::Segments => "estimated from the segments".to_string(),
+        TopSource::Unknown => "unknown".to_string(),
+    };
+    format!("top {l:.1} x {w:.1} mm, {how}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_top_line_says_which_sides_were_given_measured_or_guessed() {
+        let cut = TopSource::Scan {
+            measured: [false, true],
+        };
+        assert_eq!(
+            top_line(Some([640.1, 496.0]), cut, true),
+            "top 640.1 x 496.0 mm, measured on the scan from the given top (length given, not \
+             measured: a side out of view, width measured)"
+        );
+        assert_eq!(
+            top_line(Some([628.6, 496.0]), cut, false),
+            "top 628.6 x 496.0 mm, estimated on the scan (length not measured: a side out of \
+             view, width measured)"
+        );
+        assert_eq!(
+            top_line(Some([630.0, 498.0]), TopSource::Given, true),
+            "top 630.0 x 498.0 mm, given"
+        );
+        assert_eq!(
+            top_line(None, TopSource::Unknown, false),
+            "top size unknown"
+        );
+    }
 }
