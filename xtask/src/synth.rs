@@ -308,8 +308,8 @@ mod tests {
         let n = ideal.cloud.points().len();
         let missing = n - ideal.cloud.valid_count();
         assert!(missing * 100 <= n, "{missing} of {n} missing");
-        let mut config = SynthConfig::for_size(516, 386);
-        config.sensor = SensorConfig::default();
+        // (The default generator's sensor, on the ideal twin's scene.)
+        let config = SynthConfig::for_size(516, 386);
         let seeds = (Stress::Ideal.val_seed(), Stress::Ideal.seed());
         let real = val_scene_view(config, 5, seeds, 0, 0);
         let real_missing = n - real.cloud.valid_count();

@@ -871,8 +871,8 @@ pub fn refine_pose_free_size(
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FreeSizeOptions {
     /// Run the rounds again from the start as it is and from a shrunk and a grown guess when
-    /// the fit is weak (see the module docs). A caller with several starts can leave them to the case
-    /// where the best of its starts is weak.
+    /// the fit is weak (see the module docs). A caller with several starts can leave them to
+    /// the case where the best of its starts is weak.
     pub retry_weak: bool,
     /// End with [`take_off_ledge`]: a fit on a flange below the rim taken onto the rim.
     pub off_ledge: bool,
