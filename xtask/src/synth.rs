@@ -653,6 +653,29 @@ mod tests {
         assert_close(&e, &err, 0.3, None);
     }
 
+    /// View 6 of scene 5 of the close views' 15-scene validation twin: a 520 x 451 mm bin
+    /// less than a metre away, the frame cutting its rim on two sides, and the shipped
+    /// network's four segments on that view, with the bin's top given exactly. The given top
+    /// fits weakly (a third of its outline out of view); measured on the scan from it, the
+    /// cut sides gave 449 x 375 mm, both axes taken as measured, and that top, turned 90
+    /// degrees, was the result: 7.2 cm / 90 deg off. A side measured much shorter (over 30
+    /// mm) than the given side it would play was cut (`agreeing_axes` in the pipeline): the
+    /// 449 mm is the width, the length keeps the given 520 mm.
+    #[test]
+    fn a_given_top_is_not_replaced_by_sides_the_frame_cut_short() {
+        let sample = twin_view(Stress::Close, 15, 5, 6);
+        let segments_mm = vec![
+            [277.241, 310.830, 796.877, -124.609, 291.733, 964.411],
+            [352.012, -156.003, 831.876, -41.573, -187.573, 990.854],
+            [365.717, -163.718, 830.757, 284.177, 323.969, 793.368],
+            [-35.435, -186.467, 985.971, -123.581, 288.221, 958.088],
+        ];
+        let scores = vec![1.0, 0.99999997, 0.99999991, 0.99999949];
+        let [l, w, _] = sample.truth.bin_dims_mm;
+        let (e, err) = solve_scored(&sample, segments_mm, scores, Some([l, w]));
+        assert_close(&e, &err, 0.3, Some(([l, w], 4.0)));
+    }
+
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow
     /// 587 x 463 mm bin two metres away, its thin rim a few pixels wide, and the shipped
     /// network's four segments on that view. A plane step of the refinement under the

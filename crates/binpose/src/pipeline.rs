@@ -1337,7 +1337,8 @@ fn refine_from(
 /// axes were measured, else from it and `starts` as they are): the refinement, the top and
 /// its source. With the user's `given` top, an axis the scan did not measure (a side out of
 /// view) keeps the given size: a one-sided measurement places only one side, and the other
-/// keeps its start's place, which is the start's error.
+/// keeps its start's place, which is the start's error. So does an axis measured well short of
+/// the given side it plays ([`agreeing_axes`]): the frame cut it.
 fn refine_measured(
     cloud: &StructuredCloud,
     from: &[(Pose, BinDimensions)],
@@ -1346,20 +1347,27 @@ fn refine_measured(
     cfg: &RefineConfig,
 ) -> Result<MeasuredFit> {
     let free = refine_free_size(cloud, from, given.is_some(), cfg)?;
-    let free_score = free.refinement.fit.score;
+    let m = [free.bin.length_mm, free.bin.width_mm];
+    let mut measured = match given {
+        Some(t) => agreeing_axes(m, free.top.measured, t),
+        None => free.top.measured,
+    };
+    // The free-size fit's score speaks for the measured top only where the given one agrees.
+    let free_score = if measured == free.top.measured {
+        free.refinement.fit.score
+    } else {
+        f64::NEG_INFINITY
+    };
     // Both axes measured and a strong fit: the free-size fit ended with the refinement of this
     // top at full resolution, and that is the result. (Refining it again moves it by fractions
     // of a millimetre, and its quarter turn lays the measured length where the scan measured
     // the width: it can only outscore the measured orientation by noise, on a square bin.)
-    if free.top.measured == [true, true] && !cfg.is_weak(&free.refinement.fit) {
-        let top = [free.bin.length_mm, free.bin.width_mm];
-        let measured = free.top.measured;
+    if measured == [true, true] && !cfg.is_weak(&free.refinement.fit) {
         return Ok(MeasuredFit {
-            fit: (free.refinement, top, TopSource::Scan { measured }),
+            fit: (free.refinement, m, TopSource::Scan { measured }),
             free_score,
         });
     }
-    let mut measured = free.top.measured;
     let mut pose = free.refinement.pose;
     let bin = match given {
         Some(t) if measured != [true, true] => {
@@ -1367,7 +1375,6 @@ fn refine_measured(
             // the other given side. (With neither measured, the given top as the guess laid it,
             // length on x.)
             let (long, short) = (t[0].max(t[1]), t[0].min(t[1]));
-            let m = [free.bin.length_mm, free.bin.width_mm];
             let other = |v: f64| {
                 if (v - long).abs() <= (v - short).abs() {
                     short
@@ -1417,8 +1424,52 @@ fn refine_measured(
     })
 }
 
+/// How much shorter (mm) than the user's size of a side the scan may measure it and still count
+/// as its measure: a tape measure's error (the issue's +-10 mm) and the scan's (a few mm on a
+/// noisy or drafted rim), with room to spare. A side measured shorter still was cut: the frame
+/// cut the rim and its cut end passed for an edge (on the close validation twin, a 520 x 451 mm
+/// bin, given, measured 449 x 375 mm, ended 7.2 cm / 90 deg off). A side measured longer is
+/// kept: a lip or a flange widens the rim the scan sees beyond the bin's nominal top, and the
+/// measured top fits the rim better than the given one (a 565 x 382 mm bin of the same twin,
+/// measured 610 x 426 mm on every view that saw both axes; given its top instead, its poses
+/// moved either way, two gained 0.5-0.8 deg and one ended 90 deg off).
+const CUT_SIDE_MM: f64 = 30.0;
+
+/// Which of the axes the scan measured (`measured`, sizes `m`, length first) agree with the
+/// user's top `given`: both, when neither is shorter than the given side it plays (the longer
+/// the longer) by more than [`CUT_SIDE_MM`]; else at most one, the one nearest a given side it
+/// could play. An axis that does not agree counts as not measured and keeps the given size.
+fn agreeing_axes(m: [f64; 2], measured: [bool; 2], given: [f64; 2]) -> [bool; 2] {
+    let (long, short) = (given[0].max(given[1]), given[0].min(given[1]));
+    let plays = |v: f64, side: f64| v >= side - CUT_SIDE_MM;
+    if measured == [true, true] {
+        let (a, b) = if m[0] >= m[1] { (0, 1) } else { (1, 0) };
+        if plays(m[a], long) && plays(m[b], short) {
+            return measured;
+        }
+    }
+    // How far an axis lies from the nearest given side it could play (none: it plays none).
+    let off = |v: f64| {
+        [long, short]
+            .into_iter()
+            .filter(|&s| plays(v, s))
+            .map(|s| (v - s).abs())
+            .reduce(f64::min)
+    };
+    let best = (0..2)
+        .filter_map(|i| Some((i, off(m[i]).filter(|_| measured[i])?)))
+        .min_by(|x, y| x.1.total_cmp(&y.1));
+    let mut out = [false; 2];
+    if let Some((i, _)) = best {
+        out[i] = true;
+    }
+    out
+}
+
 /// [`refine_measured`]'s result: the refinement, its top and the top's source, and the score
-/// of the free-size fit it came from (under the top the scan measured there).
+/// of the free-size fit it came from (under the top the scan measured there; minus infinity
+/// when an axis measured there did not agree with the given top, [`agreeing_axes`]: that
+/// score speaks for a top the result does not keep).
 struct MeasuredFit {
     fit: (binpose_geom::refine::Refinement, [f64; 2], TopSource),
     free_score: f64,
@@ -1703,6 +1754,30 @@ mod tests {
             }
         }
         StructuredCloud::new(w, h, pts).unwrap()
+    }
+
+    /// A measured side counts unless the frame cut it short: both axes when neither is well
+    /// short of the given side it plays; else the one nearest a given side it can play; a side
+    /// well short of both is not measured.
+    #[test]
+    fn measured_sides_agree_with_the_given_top_or_count_as_not_measured() {
+        let given = [520.0, 451.0];
+        let (both, x, y) = ([true, true], [true, false], [false, true]);
+        assert_eq!(agreeing_axes([530.0, 441.0], both, given), both);
+        // Measured the other way round (length on y): still both.
+        assert_eq!(agreeing_axes([445.0, 525.0], both, given), both);
+        // Longer than given (a lip widens the rim): both.
+        assert_eq!(agreeing_axes([565.0, 496.0], both, given), both);
+        // The frame cut both axes: the 449 mm is the width, the 375 mm nothing.
+        assert_eq!(agreeing_axes([449.0, 375.0], both, given), x);
+        // Both near the shorter side: only the nearer one.
+        assert_eq!(agreeing_axes([460.0, 449.0], both, given), y);
+        assert_eq!(agreeing_axes([410.0, 380.0], both, given), [false; 2]);
+        // One axis measured: kept unless cut short of both given sides.
+        assert_eq!(agreeing_axes([515.0, 300.0], x, given), x);
+        assert_eq!(agreeing_axes([600.0, 455.0], y, given), y);
+        assert_eq!(agreeing_axes([300.0, 600.0], x, given), [false; 2]);
+        assert_eq!(agreeing_axes([520.0, 451.0], [false; 2], given), [false; 2]);
     }
 
     /// Starts from the scan: the open bin's rim, with its rectangle as the top's guess; the
