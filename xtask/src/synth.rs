@@ -676,6 +676,84 @@ mod tests {
         assert_close(&e, &err, 0.3, Some(([l, w], 4.0)));
     }
 
+    /// Four views of the close views' 15-scene validation twin, each bin's rim cut by the frame,
+    /// and the shipped network's segments there, the top given exactly or as a tape measure's
+    /// (each side 10 mm off). The given top fits weakly; measured on the scan from it, one axis
+    /// is measured. Refined again under the kept top, a right place can score below a wrong one
+    /// and a wrong place can be searched onto the right one: from the right place (scene 6,
+    /// view 10: 0.30 under the kept top, 0.50 measured) the search of weak fits found one 12 cm
+    /// off (0.36); on scene 8, view 0 a start refined under the kept top ended 7 cm off (0.58
+    /// against 0.44, 0.75 measured); on scene 10, view 4, top exact, the measured place alone
+    /// moved 4 cm off (0.33) and won on the measured score of the place it had left; on scene
+    /// 0, view 12 the measured place was 12 cm off (0.49) and the search found the right one
+    /// (0.62; 0.56 cm off there). The free-size fit's score now vouches only for a result at
+    /// the place it measured (`same_place` in the pipeline), and that place refined as it is
+    /// competes with a result that left it.
+    #[test]
+    fn a_given_top_keeps_the_place_measured_on_a_close_view_or_finds_a_better_one() {
+        let views = [
+            (
+                6,
+                10,
+                [10.0, -10.0],
+                [
+                    [195.846, -168.387, 854.979, -114.239, 143.782, 1005.511],
+                    [211.676, -157.330, 859.940, -60.919, -355.508, 688.665],
+                    [-67.275, -361.131, 690.948, -392.053, -45.625, 834.450],
+                    [-117.405, 143.830, 1008.122, -379.136, -47.398, 832.537],
+                ],
+                [1.0, 1.0, 1.0, 0.99999997],
+                0.3,
+            ),
+            (
+                8,
+                0,
+                [10.0, 10.0],
+                [
+                    [312.396, -179.609, 800.622, -189.419, -180.867, 849.173],
+                    [294.424, 93.549, 928.247, -191.975, 87.039, 969.559],
+                    [301.709, -179.821, 810.920, 292.832, 91.187, 937.379],
+                    [-176.342, -183.202, 843.001, -187.261, 85.470, 961.029],
+                ],
+                [1.0, 1.0, 0.99999967, 0.99999955],
+                0.3,
+            ),
+            (
+                10,
+                4,
+                [0.0, 0.0],
+                [
+                    [264.405, -266.567, 795.216, -283.820, -324.977, 794.012],
+                    [201.709, 62.845, 884.732, -324.101, -12.770, 891.361],
+                    [251.296, -265.286, 797.679, 208.701, 60.256, 885.403],
+                    [-265.493, -329.797, 794.475, -311.944, -5.473, 888.283],
+                ],
+                [1.0, 1.0, 0.99999964, 0.99999958],
+                0.3,
+            ),
+            (
+                0,
+                12,
+                [10.0, 10.0],
+                [
+                    [249.436, -216.488, 819.540, 36.393, -280.832, 818.337],
+                    [26.130, -284.906, 816.101, -196.304, 297.499, 1166.570],
+                    [238.190, -231.034, 851.839, 21.914, 345.681, 1191.930],
+                    [32.977, 359.660, 1175.235, -192.162, 293.512, 1183.202],
+                ],
+                [1.0, 0.99999994, 0.99999991, 0.99999884],
+                1.0,
+            ),
+        ];
+        for (scene, view, off, segments_mm, scores, limit) in views {
+            let sample = twin_view(Stress::Close, 15, scene, view);
+            let [l, w, _] = sample.truth.bin_dims_mm;
+            let top = [l + off[0], w + off[1]];
+            let (e, err) = solve_scored(&sample, segments_mm.to_vec(), scores.to_vec(), Some(top));
+            assert_close(&e, &err, limit, None);
+        }
+    }
+
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow
     /// 587 x 463 mm bin two metres away, its thin rim a few pixels wide, and the shipped
     /// network's four segments on that view. A plane step of the refinement under the

@@ -177,6 +177,17 @@ impl Pose {
         Pose::new(r_inv, -(r_inv * self.translation_mm))
     }
 
+    /// The turn (degrees) from this pose to `other`, the 180 degree twin about the bin's z axis
+    /// ([`Pose::symmetric_twin`]) counting as no turn: the same rectangle. The angle comes from
+    /// the relative rotation's trace, clamped (`Rotation3::angle` is NaN for a rotation a
+    /// rounding error away from the identity, and `f64::min` then takes the twin's 180).
+    pub fn turn_deg_to(&self, other: &Pose) -> f64 {
+        let angle = |r: Rotation3<f64>| ((r.matrix().trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+        let a = angle(self.rotation.inverse() * other.rotation);
+        let b = angle(self.symmetric_twin().rotation.inverse() * other.rotation);
+        a.min(b).to_degrees()
+    }
+
     /// The same bin turned by 180 degrees about its own z axis: the rotation with its first two
     /// columns negated. A rectangular bin looks identical in both poses.
     pub fn symmetric_twin(&self) -> Pose {
@@ -286,5 +297,34 @@ mod tests {
         let rel = p.rotation.inverse() * twin.rotation;
         assert_relative_eq!(rel.angle(), std::f64::consts::PI, epsilon = 1e-9);
         assert_relative_eq!(twin.rotation.matrix().determinant(), 1.0, epsilon = 1e-12);
+    }
+
+    /// The turn between poses: none to itself (a number, where `Rotation3::angle` of a product a
+    /// rounding error off the identity is NaN) or to its twin, 90 degrees to its quarter turn.
+    #[test]
+    fn turns_between_poses() {
+        for axis in [
+            Vector3::new(0.5, 0.1, -0.4),
+            Vector3::new(2.0, -1.0, 0.3),
+            Vector3::new(0.0, 0.0, 1e-9),
+        ] {
+            let p = Pose::from_axis_angle(axis, Vector3::new(1.0, 2.0, 3.0)).unwrap();
+            assert!(p.turn_deg_to(&p) < 1e-5, "{}", p.turn_deg_to(&p));
+            assert!(p.turn_deg_to(&p.symmetric_twin()) < 1e-5);
+            assert_relative_eq!(p.turn_deg_to(&p.quarter_turned()), 90.0, epsilon = 1e-6);
+        }
+        // A rotation whose product with its inverse has a trace just over 3.
+        let nan_prone = (0..2000).find_map(|k| {
+            let a = k as f64 * 0.0137;
+            let p =
+                Pose::from_axis_angle(Vector3::new(a.sin(), a.cos(), 0.3 * a), Vector3::zeros())
+                    .unwrap();
+            (p.rotation.inverse() * p.rotation)
+                .angle()
+                .is_nan()
+                .then_some(p)
+        });
+        let p = nan_prone.expect("some rotation's product with its inverse rounds over trace 3");
+        assert_eq!(p.turn_deg_to(&p), 0.0);
     }
 }

@@ -1293,7 +1293,7 @@ fn refine_from(
                     // right place, 0.43 for the given top turned 90 degrees, 0.90 for the
                     // measured top).
                     match (given, refine_measured(cloud, &from, &starts, Some(t), cfg)) {
-                        (Ok(g), Ok(m)) if m.score() <= g.fit.score => (g, t, TopSource::Given),
+                        (Ok(g), Ok(m)) if m.score <= g.fit.score => (g, t, TopSource::Given),
                         (Ok(g), Err(_)) => (g, t, TopSource::Given),
                         (_, Ok(m)) => m.fit,
                         (Err(_), Err(e)) => return Err(e),
@@ -1365,7 +1365,7 @@ fn refine_measured(
     if measured == [true, true] && !cfg.is_weak(&free.refinement.fit) {
         return Ok(MeasuredFit {
             fit: (free.refinement, m, TopSource::Scan { measured }),
-            free_score,
+            score: free_score,
         });
     }
     let mut pose = free.refinement.pose;
@@ -1413,15 +1413,59 @@ fn refine_measured(
         again.extend(starts.iter().copied());
         (again, QuarterTurns::Not)
     };
-    let r = refine_known_size_with(cloud, again, &bin, cfg, turns)?;
+    let r = refine_known_size_with(cloud, again, &bin, cfg, turns, WeakSearch::Tried)?;
+    // The free-size fit's score vouches for the place it measured (`pose`, in the kept top's
+    // frame), not for a place the refinement under the kept top moved to: under a tape
+    // measure's top both a right place and a wrong one can win on their own scores.
+    let vouched = |r: &binpose_geom::refine::Refinement| {
+        if same_place(&r.pose, &pose) {
+            r.fit.score.max(free_score)
+        } else {
+            r.fit.score
+        }
+    };
+    let mut best = (vouched(&r), r);
+    // With a given top, a result that left the measured place competes with that place
+    // refined as it is (no other start, no search of weak fits), which keeps the free-size
+    // fit's score. On the close validation twin, nominal sizes: from a right place (0.30
+    // under the kept top, 0.50 measured) the search found one 12 cm off (0.36), and on another
+    // view a start refined under the kept top ended 7 cm off (0.58 against 0.44, 0.75
+    // measured); from a wrong place (12 cm off, 0.49 both ways) the search found the right
+    // one (0.62). Height only keeps the result (the score here only weighs a given top).
+    if given.is_some() && !same_place(&best.1.pose, &pose) {
+        let place = vec![pose];
+        if let Ok(p) =
+            refine_known_size_with(cloud, place, &bin, cfg, QuarterTurns::Not, WeakSearch::Not)
+        {
+            let s = vouched(&p);
+            if s > best.0 {
+                best = (s, p);
+            }
+        }
+    }
+    let (score, r) = best;
     Ok(MeasuredFit {
         fit: (
             r,
             [bin.length_mm, bin.width_mm],
             TopSource::Scan { measured },
         ),
-        free_score,
+        score,
     })
+}
+
+/// How far (mm, degrees) a refinement may move from the place the free-size fit measured and
+/// still be that place: the top's change from the measured to the kept one moves the centre by
+/// half of it along an axis (a few mm for a tape measure's top, up to about 10 mm where the
+/// given size replaces a side the frame cut; [`CUT_SIDE_MM`]).
+const SAME_PLACE_MM: f64 = 20.0;
+const SAME_PLACE_DEG: f64 = 2.0;
+
+/// Whether two poses of a bin are the same place ([`SAME_PLACE_MM`], [`SAME_PLACE_DEG`]; the
+/// bin's top is symmetric under a half turn about its axis).
+fn same_place(a: &Pose, b: &Pose) -> bool {
+    (a.translation_mm - b.translation_mm).norm() <= SAME_PLACE_MM
+        && a.turn_deg_to(b) <= SAME_PLACE_DEG
 }
 
 /// How much shorter (mm) than the user's size of a side the scan may measure it and still count
@@ -1466,20 +1510,14 @@ fn agreeing_axes(m: [f64; 2], measured: [bool; 2], given: [f64; 2]) -> [bool; 2]
     out
 }
 
-/// [`refine_measured`]'s result: the refinement, its top and the top's source, and the score
-/// of the free-size fit it came from (under the top the scan measured there; minus infinity
-/// when an axis measured there did not agree with the given top, [`agreeing_axes`]: that
-/// score speaks for a top the result does not keep).
+/// [`refine_measured`]'s result: the refinement, its top and the top's source, and its score
+/// as weighed against a given top's fit: the better of its own and the free-size fit's it came
+/// from (under the top the scan measured there) when it stayed at the place that fit measured
+/// ([`same_place`]), else its own; the free-size fit's counts only where every axis measured
+/// there agreed with the given top ([`agreeing_axes`]).
 struct MeasuredFit {
     fit: (binpose_geom::refine::Refinement, [f64; 2], TopSource),
-    free_score: f64,
-}
-
-impl MeasuredFit {
-    /// The better of the result's score and the free-size fit's.
-    fn score(&self) -> f64 {
-        self.fit.0.fit.score.max(self.free_score)
-    }
+    score: f64,
 }
 
 /// Height only (or a given top that fits weakly, `top_given`): the pose and the top refined
@@ -1602,7 +1640,14 @@ fn refine_known_size(
     bin: &BinDimensions,
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::refine::Refinement> {
-    refine_known_size_with(cloud, starts, bin, cfg, QuarterTurns::Tried)
+    refine_known_size_with(
+        cloud,
+        starts,
+        bin,
+        cfg,
+        QuarterTurns::Tried,
+        WeakSearch::Tried,
+    )
 }
 
 /// Whether [`refine_known_size_with`] also refines each start turned 90 degrees.
@@ -1612,20 +1657,30 @@ enum QuarterTurns {
     Not,
 }
 
-/// [`refine_known_size`], with or without the quarter-turned starts.
+/// Whether [`refine_known_size_with`] searches around a weak best fit (its pass 2).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum WeakSearch {
+    Tried,
+    Not,
+}
+
+/// [`refine_known_size`], with or without the quarter-turned starts and the search of weak
+/// fits.
 fn refine_known_size_with(
     cloud: &StructuredCloud,
     starts: Vec<Pose>,
     bin: &BinDimensions,
     cfg: &RefineConfig,
     turns: QuarterTurns,
+    search: WeakSearch,
 ) -> Result<binpose_geom::refine::Refinement> {
     let starts = match turns {
         QuarterTurns::Tried => with_quarter_turns(&starts),
         QuarterTurns::Not => starts,
     };
     // Pass 1: every start refined without the wide search of weak fits. Pass 2, only when the
-    // best of those is weak: the full refinement (with the wide search) of each start in turn,
+    // best of those is weak (and `search` says so): the full refinement (with the wide search)
+    // of each start in turn,
     // the given ones first, until one fits well. Most scans stop after pass 1, which keeps the
     // solver at tens of milliseconds.
     let quick = cfg.without_search();
@@ -1650,7 +1705,7 @@ fn refine_known_size_with(
         }
     }
     let mut best = pick_refinement(&results);
-    if best.as_ref().is_none_or(is_weak) {
+    if search == WeakSearch::Tried && best.as_ref().is_none_or(is_weak) {
         for (k, start) in starts.iter().enumerate() {
             match refine_pose(&fit, start, bin, cfg) {
                 Ok(r) => {
