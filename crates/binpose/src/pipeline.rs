@@ -1286,8 +1286,8 @@ fn refine_from(
                         .map(|p| (p, bin))
                         .collect();
                     // The measured place is judged by the better of its fits, under the
-                    // top the scan measured there (`MeasuredFit::free_score`) and under the
-                    // top it keeps: under the given sizes, a tape measure's, a right pose can
+                    // top the scan measured there and under the top it keeps
+                    // (`MeasuredFit::score`): under the given sizes, a tape measure's, a right pose can
                     // score below a wrong one (on the ideal sensor's validation twin, a 630 x
                     // 498 mm bin given 10 mm too large, its rim cut by the frame: 0.39 at the
                     // right place, 0.43 for the given top turned 90 degrees, 0.90 for the
@@ -1413,7 +1413,9 @@ fn refine_measured(
         again.extend(starts.iter().copied());
         (again, QuarterTurns::Not)
     };
-    let r = refine_known_size_with(cloud, again, &bin, cfg, turns, WeakSearch::Tried)?;
+    // (`place`: the first start's refinement without the search of weak fits, that is, the
+    // measured place refined as it is.)
+    let (r, place) = refine_known_size_with(cloud, again, &bin, cfg, turns)?;
     // The free-size fit's score vouches for the place it measured (`pose`, in the kept top's
     // frame), not for a place the refinement under the kept top moved to: under a tape
     // measure's top both a right place and a wrong one can win on their own scores.
@@ -1432,15 +1434,10 @@ fn refine_measured(
     // view a start refined under the kept top ended 7 cm off (0.58 against 0.44, 0.75
     // measured); from a wrong place (12 cm off, 0.49 both ways) the search found the right
     // one (0.62). Height only keeps the result (the score here only weighs a given top).
-    if given.is_some() && !same_place(&best.1.pose, &pose) {
-        let place = vec![pose];
-        if let Ok(p) =
-            refine_known_size_with(cloud, place, &bin, cfg, QuarterTurns::Not, WeakSearch::Not)
-        {
-            let s = vouched(&p);
-            if s > best.0 {
-                best = (s, p);
-            }
+    if let Some(p) = place.filter(|_| given.is_some() && !same_place(&best.1.pose, &pose)) {
+        let s = vouched(&p);
+        if s > best.0 {
+            best = (s, p);
         }
     }
     let (score, r) = best;
@@ -1640,14 +1637,7 @@ fn refine_known_size(
     bin: &BinDimensions,
     cfg: &RefineConfig,
 ) -> Result<binpose_geom::refine::Refinement> {
-    refine_known_size_with(
-        cloud,
-        starts,
-        bin,
-        cfg,
-        QuarterTurns::Tried,
-        WeakSearch::Tried,
-    )
+    Ok(refine_known_size_with(cloud, starts, bin, cfg, QuarterTurns::Tried)?.0)
 }
 
 /// Whether [`refine_known_size_with`] also refines each start turned 90 degrees.
@@ -1657,30 +1647,24 @@ enum QuarterTurns {
     Not,
 }
 
-/// Whether [`refine_known_size_with`] searches around a weak best fit (its pass 2).
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum WeakSearch {
-    Tried,
-    Not,
-}
-
-/// [`refine_known_size`], with or without the quarter-turned starts and the search of weak
-/// fits.
+/// [`refine_known_size`], with or without the quarter-turned starts: the best refinement, and
+/// the first start's refinement without the search of weak fits (`None` where it failed).
 fn refine_known_size_with(
     cloud: &StructuredCloud,
     starts: Vec<Pose>,
     bin: &BinDimensions,
     cfg: &RefineConfig,
     turns: QuarterTurns,
-    search: WeakSearch,
-) -> Result<binpose_geom::refine::Refinement> {
+) -> Result<(
+    binpose_geom::refine::Refinement,
+    Option<binpose_geom::refine::Refinement>,
+)> {
     let starts = match turns {
         QuarterTurns::Tried => with_quarter_turns(&starts),
         QuarterTurns::Not => starts,
     };
     // Pass 1: every start refined without the wide search of weak fits. Pass 2, only when the
-    // best of those is weak (and `search` says so): the full refinement (with the wide search)
-    // of each start in turn,
+    // best of those is weak: the full refinement (with the wide search) of each start in turn,
     // the given ones first, until one fits well. Most scans stop after pass 1, which keeps the
     // solver at tens of milliseconds.
     let quick = cfg.without_search();
@@ -1704,8 +1688,9 @@ fn refine_known_size_with(
             }
         }
     }
+    let first_quick = results.first().copied().flatten();
     let mut best = pick_refinement(&results);
-    if search == WeakSearch::Tried && best.as_ref().is_none_or(is_weak) {
+    if best.as_ref().is_none_or(is_weak) {
         for (k, start) in starts.iter().enumerate() {
             match refine_pose(&fit, start, bin, cfg) {
                 Ok(r) => {
@@ -1724,12 +1709,13 @@ fn refine_known_size_with(
             }
         }
     }
-    best.ok_or_else(|| {
+    let best = best.ok_or_else(|| {
         anyhow::anyhow!(
             "refinement found no rim near the start: {}",
             last_err.map_or(String::new(), |e| e.to_string())
         )
-    })
+    })?;
+    Ok((best, first_quick))
 }
 
 /// The refinement with the highest fit score.
