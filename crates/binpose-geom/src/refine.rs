@@ -1681,11 +1681,12 @@ fn is_polish(start: &Pose, pose: &Pose) -> bool {
 }
 
 /// The turn from `from` to `to` (degrees), the 180 degree twin about the bin's z axis
-/// counting as no turn (the same rectangle).
+/// counting as no turn (the same rectangle): [`Pose::turn_deg_to`]. (`Rotation3::angle` of
+/// the relative rotation, used here before, is NaN for a rotation a rounding error off the
+/// identity, and a result that had not turned then counted as turned 180 degrees, far, or
+/// with the twin's angle NaN too, as no polish.)
 fn turn_deg(from: &Pose, to: &Pose) -> f64 {
-    let a = (from.rotation.inverse() * to.rotation).angle();
-    let b = (from.symmetric_twin().rotation.inverse() * to.rotation).angle();
-    a.min(b).to_degrees()
+    from.turn_deg_to(to)
 }
 
 /// Whether a far result (turned more than [`RefineConfig::far_turn_deg`], or otherwise
@@ -1892,6 +1893,30 @@ mod tests {
         (0..n)
             .map(|i| centre - half + 2.0 * half * (i as f64 + 0.5) / n as f64)
             .collect()
+    }
+
+    /// A result that did not turn is near its start for the far rule (and a polish), also for
+    /// a rotation whose product with its own inverse rounds to a trace over 3, where
+    /// `Rotation3::angle` is NaN (it once made such a result count as turned 180 degrees).
+    #[test]
+    fn a_result_that_did_not_turn_is_near_its_start() {
+        let cfg = RefineConfig::default();
+        let mut nan_prone = 0;
+        for k in 0..2000 {
+            let a = k as f64 * 0.0137;
+            let axis = Vector3::new(a.sin(), a.cos(), 0.3 * a);
+            let p = Pose::from_axis_angle(axis, Vector3::new(10.0, -5.0, 900.0)).unwrap();
+            nan_prone += usize::from((p.rotation.inverse() * p.rotation).angle().is_nan());
+            let moved = Pose::new(p.rotation, p.translation_mm + Vector3::new(2.0, 0.0, 0.0));
+            assert!(
+                turn_deg(&p, &moved) < 1e-5,
+                "pose {k}: {}",
+                turn_deg(&p, &moved)
+            );
+            assert!(turn_deg(&p, &moved) <= cfg.far_turn_deg && is_polish(&p, &moved));
+            assert!(turn_deg(&p, &p.symmetric_twin()) < 1e-5, "pose {k}");
+        }
+        assert!(nan_prone > 0, "no rotation here rounds over trace 3");
     }
 
     #[test]
