@@ -754,6 +754,33 @@ mod tests {
         }
     }
 
+    /// View 0 of scene 2 of the default validation split: a long, narrow bin (625 x 206 mm),
+    /// its top given a tape measure's 10 mm too large on both sides, and the shipped network's
+    /// four segments on that view. Under the given top the best fit scored 0.52, unreliable
+    /// but above the weak fits' 0.5, so the top was not measured and the pose ended 0.52 cm /
+    /// 2.8 deg off, 6 mm sunk into the support. A given top that fits unreliably is measured
+    /// on the scan too (the measured top fits at 0.93, 0.05 cm off), and the better fit wins.
+    #[test]
+    fn a_tape_measures_top_that_fits_unreliably_is_measured_on_the_scan() {
+        let sample = val_view((516, 386), 2, 0);
+        let segments_mm = vec![
+            [375.948, -219.290, 1433.710, -33.099, 141.119, 1653.999],
+            [378.184, -208.907, 1430.960, 197.838, -387.395, 1417.359],
+            [210.320, -393.361, 1423.813, -206.808, -30.528, 1645.285],
+            [-23.282, 137.272, 1672.343, -200.724, -29.266, 1662.842],
+        ];
+        let [l, w, _] = sample.truth.bin_dims_mm;
+        let top = [l + 10.0, w + 10.0];
+        let (e, err) = solve_scored(&sample, segments_mm, vec![1.0; 4], Some(top));
+        assert_close(&e, &err, 0.2, Some(([l, w], 5.0)));
+        assert!(
+            matches!(e.top_source, binpose::pipeline::TopSource::Scan { .. }),
+            "{:?}",
+            e.top_source
+        );
+        assert!(e.reliable, "fit {:?}", e.fit);
+    }
+
     /// View 3 of scene 1 of the default validation split rendered at 1280 x 1024: a shallow
     /// 587 x 463 mm bin two metres away, its thin rim a few pixels wide, and the shipped
     /// network's four segments on that view. A plane step of the refinement under the

@@ -1268,14 +1268,15 @@ fn refine_from(
     cfg: &RefineConfig,
 ) -> Result<(binpose_geom::refine::Refinement, [f64; 2], TopSource)> {
     let starts: Vec<Pose> = guessed.iter().map(|g| g.0).collect();
-    // With a top given: refine with it; a weak fit may mean the sizes are a tape measure's
-    // (a few mm off), so then the top is also measured on the scan from the given one, and
-    // the better fit wins. Without one: measured on the scan from the segments' guess.
+    // With a top given: refine with it; a fit that is weak or not reliable may mean the
+    // sizes are a tape measure's (a few mm off), so then the top is also measured on the scan
+    // from the given one, and the better fit wins (see [`fits_as_given`]). Without one:
+    // measured on the scan from the segments' guess.
     let out = match size.top_mm {
         Some(t) => {
             let bin = BinDimensions::new(t[0], t[1], size.height_mm)?;
             match refine_known_size(cloud, starts.clone(), &bin, cfg) {
-                Ok(g) if !cfg.is_weak(&g.fit) => (g, t, TopSource::Given),
+                Ok(g) if fits_as_given(&g.fit, cfg) => (g, t, TopSource::Given),
                 given => {
                     let from: Vec<(Pose, BinDimensions)> = given
                         .as_ref()
@@ -1329,6 +1330,19 @@ fn refine_from(
         }
     };
     Ok(out)
+}
+
+/// Whether a fit under the user's top stands as it is, with no measurement of the top: it is
+/// neither weak ([`RefineConfig::is_weak`]) nor below the reliability thresholds
+/// ([`is_reliable`]; with the default configuration the new case is a score in 0.5-0.7). A
+/// tape measure's top 10 mm off commonly fits there, and the top measured on the scan fits at
+/// 0.8-0.95: on the default validation split, nominal sizes, before this rule and the
+/// refinement's `turn_deg` fix, 25 of 100 poses were flagged and 0.051 cm / 0.091 deg mean off;
+/// with both, 1 and 0.029 / 0.024 (the full size's 0.03 / 0.02). It holds for an exact top
+/// too: the measured top wins where it fits better (on a flanged or lipped bin, the rim's outer
+/// edge as seen). (docs/refinement.md, "A fit under the given top that is not reliable".)
+fn fits_as_given(fit: &FitQuality, cfg: &RefineConfig) -> bool {
+    !cfg.is_weak(fit) && is_reliable(Some(fit))
 }
 
 /// The top measured on the scan from each of `from` (a start and its guessed bin, length on
@@ -1517,9 +1531,10 @@ struct MeasuredFit {
     score: f64,
 }
 
-/// Height only (or a given top that fits weakly, `top_given`): the pose and the top refined
-/// together from each start and its guess (no wide search; a score under a wrong top says
-/// little, so each start gets its own size estimate), the best final fit ([`FitRank`]) wins.
+/// Height only (or a given top that fits weakly or unreliably, `top_given`): the pose and the
+/// top refined together from each start and its guess (no wide search; a score under a wrong
+/// top says little, so each start gets its own size estimate), the best final fit
+/// ([`FitRank`]) wins.
 fn refine_free_size(
     cloud: &StructuredCloud,
     from: &[(Pose, BinDimensions)],
