@@ -1676,17 +1676,8 @@ pub const POLISH_SHIFT_MM: f64 = 5.0;
 /// Whether `pose` is a polish of `start`: turned at most [`POLISH_TURN_DEG`] (the 180 degree
 /// twin counting as no turn) and moved at most [`POLISH_SHIFT_MM`].
 fn is_polish(start: &Pose, pose: &Pose) -> bool {
-    turn_deg(start, pose) <= POLISH_TURN_DEG
+    start.turn_deg_to(pose) <= POLISH_TURN_DEG
         && (pose.translation_mm - start.translation_mm).norm() <= POLISH_SHIFT_MM
-}
-
-/// The turn from `from` to `to` (degrees), the 180 degree twin about the bin's z axis
-/// counting as no turn (the same rectangle): [`Pose::turn_deg_to`]. (`Rotation3::angle` of
-/// the relative rotation, used here before, is NaN for a rotation a rounding error off the
-/// identity, and a result that had not turned then counted as turned 180 degrees, far, or
-/// with the twin's angle NaN too, as no polish.)
-fn turn_deg(from: &Pose, to: &Pose) -> f64 {
-    from.turn_deg_to(to)
 }
 
 /// Whether a far result (turned more than [`RefineConfig::far_turn_deg`], or otherwise
@@ -1840,7 +1831,7 @@ pub fn refine_pose(
     let pick = |far: bool| {
         results
             .iter()
-            .filter(|r| (turn_deg(initial, &r.1) > cfg.far_turn_deg) == far)
+            .filter(|r| (initial.turn_deg_to(&r.1) > cfg.far_turn_deg) == far)
             .max_by(|a, b| a.2.score.total_cmp(&b.2.score))
             .copied()
     };
@@ -1897,7 +1888,8 @@ mod tests {
 
     /// A result that did not turn is near its start for the far rule (and a polish), also for
     /// a rotation whose product with its own inverse rounds to a trace over 3, where
-    /// `Rotation3::angle` is NaN (it once made such a result count as turned 180 degrees).
+    /// `Rotation3::angle` is NaN: the refinement's turns once took it, and such a result then
+    /// counted as turned 180 degrees (far) or, with the twin's angle NaN too, as no polish.
     #[test]
     fn a_result_that_did_not_turn_is_near_its_start() {
         let cfg = RefineConfig::default();
@@ -1909,12 +1901,12 @@ mod tests {
             nan_prone += usize::from((p.rotation.inverse() * p.rotation).angle().is_nan());
             let moved = Pose::new(p.rotation, p.translation_mm + Vector3::new(2.0, 0.0, 0.0));
             assert!(
-                turn_deg(&p, &moved) < 1e-5,
+                p.turn_deg_to(&moved) < 1e-5,
                 "pose {k}: {}",
-                turn_deg(&p, &moved)
+                p.turn_deg_to(&moved)
             );
-            assert!(turn_deg(&p, &moved) <= cfg.far_turn_deg && is_polish(&p, &moved));
-            assert!(turn_deg(&p, &p.symmetric_twin()) < 1e-5, "pose {k}");
+            assert!(p.turn_deg_to(&moved) <= cfg.far_turn_deg && is_polish(&p, &moved));
+            assert!(p.turn_deg_to(&p.symmetric_twin()) < 1e-5, "pose {k}");
         }
         assert!(nan_prone > 0, "no rotation here rounds over trace 3");
     }

@@ -1286,13 +1286,12 @@ fn refine_from(
                         .chain(starts.iter().copied())
                         .map(|p| (p, bin))
                         .collect();
-                    // The measured place is judged by the better of its fits, under the
-                    // top the scan measured there and under the top it keeps
-                    // (`MeasuredFit::score`): under the given sizes, a tape measure's, a right pose can
-                    // score below a wrong one (on the ideal sensor's validation twin, a 630 x
-                    // 498 mm bin given 10 mm too large, its rim cut by the frame: 0.39 at the
-                    // right place, 0.43 for the given top turned 90 degrees, 0.90 for the
-                    // measured top).
+                    // The measured place is judged by the better of its fits, under the top the
+                    // scan measured there and under the top it keeps (`MeasuredFit::score`): under
+                    // the given sizes, a tape measure's, a right pose can score below a wrong one
+                    // (on the ideal sensor's validation twin, a 630 x 498 mm bin given 10 mm too
+                    // large, its rim cut by the frame: 0.39 at the right place, 0.43 for the given
+                    // top turned 90 degrees, 0.90 for the measured top).
                     match (given, refine_measured(cloud, &from, &starts, Some(t), cfg)) {
                         (Ok(g), Ok(m)) if m.score <= g.fit.score => (g, t, TopSource::Given),
                         (Ok(g), Err(_)) => (g, t, TopSource::Given),
@@ -1337,7 +1336,7 @@ fn refine_from(
 /// ([`is_reliable`]; with the default configuration the new case is a score in 0.5-0.7). A
 /// tape measure's top 10 mm off commonly fits there, and the top measured on the scan fits at
 /// 0.8-0.95: on the default validation split, nominal sizes, before this rule and the
-/// refinement's `turn_deg` fix, 25 of 100 poses were flagged and 0.051 cm / 0.091 deg mean off;
+/// refinement's turn fix, 25 of 100 poses were flagged and 0.051 cm / 0.091 deg mean off;
 /// with both, 1 and 0.029 / 0.024 (the full size's 0.03 / 0.02). It holds for an exact top
 /// too: the measured top wins where it fits better (on a flanged or lipped bin, the rim's outer
 /// edge as seen). (docs/refinement.md, "A fit under the given top that is not reliable".)
