@@ -19,6 +19,7 @@ mod pose;
 mod segment;
 
 pub mod cases;
+pub mod frame;
 pub mod rectfit;
 pub mod refine;
 pub mod robust;

@@ -42,6 +42,7 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::frame::GridCamera;
 use crate::{BinDimensions, GeomError, Pose};
 
 /// The bin's outer box for refinement: length x width of the top, full height (mm).
@@ -1374,6 +1375,139 @@ pub fn score_pose(
     let geo = Geometry::new(bin)?;
     let pts = subsample(points, cfg.fine_max_points);
     Ok(score_geo(&pts, pose, &geo, cfg))
+}
+
+/// The scan's depth noise on the rim (mm, one standard deviation along the bin's axis), from
+/// the structured grid: over pixels whose points lie on the posed rim's ring (within
+/// [`RefineConfig::ring_inner_mm`] inside the outline, twice the plane tolerance of its
+/// height), the second difference of the height along the grid, each point against the mean
+/// of its two neighbours across it in one of four directions (row, column, both diagonals),
+/// both neighbours on the ring's band too. On a flat face a second difference holds noise
+/// alone (its variance 1.5 times the points'), whatever the pose's error, so the estimate does
+/// not depend on the pose being right; the median of the absolute differences leaves out the
+/// triplets that cross an edge. Noise correlated between neighbouring pixels (a sensor's
+/// smoothing) is underestimated.
+///
+/// `points`: the scan row-major, `width` points a row, zeros missing. `None` when the points
+/// are not a grid of that width or fewer than [`NOISE_MIN_TRIPLETS`] triplets lie on the
+/// ring; errors only on an invalid bin.
+pub fn rim_noise_mm(
+    points: &[[f32; 3]],
+    width: usize,
+    pose: &Pose,
+    bin: &BinBox,
+    cfg: &RefineConfig,
+) -> Result<Option<f64>, GeomError> {
+    let geo = Geometry::new(bin)?;
+    if width < 3 || points.len() % width != 0 || points.len() / width < 3 {
+        return Ok(None);
+    }
+    let height = points.len() / width;
+    let band = 2.0 * cfg.plane_tolerance_mm;
+    let to_bin = ToBin::new(pose);
+    // The height of a point on the ring's band, if it is one.
+    let on_ring = |p: &[f32; 3]| -> Option<f64> {
+        if !is_valid(p) {
+            return None;
+        }
+        let dz = to_bin.z(p) - geo.top_z;
+        if dz.abs() > band {
+            return None;
+        }
+        let out = geo.outside(&to_bin.apply(p));
+        (out <= 3.0 && out >= -cfg.ring_inner_mm).then_some(dz)
+    };
+    // Centres on a stride of the grid: about `fine_max_points` of them.
+    let stride = ((points.len() as f64 / cfg.fine_max_points.max(1) as f64)
+        .sqrt()
+        .ceil() as usize)
+        .max(1);
+    let mut diffs = Vec::new();
+    for r in (1..height - 1).step_by(stride) {
+        for c in (1..width - 1).step_by(stride) {
+            let i = r * width + c;
+            let Some(dz) = on_ring(&points[i]) else {
+                continue;
+            };
+            for (a, b) in [
+                (i - 1, i + 1),
+                (i - width, i + width),
+                (i - width - 1, i + width + 1),
+                (i - width + 1, i + width - 1),
+            ] {
+                if let (Some(za), Some(zb)) = (on_ring(&points[a]), on_ring(&points[b])) {
+                    diffs.push((dz - 0.5 * (za + zb)).abs());
+                }
+            }
+        }
+    }
+    if diffs.len() < NOISE_MIN_TRIPLETS {
+        return Ok(None);
+    }
+    let mid = diffs.len() / 2;
+    let (_, median, _) = diffs.select_nth_unstable_by(mid, f64::total_cmp);
+    // A normal's median absolute value is 0.6745 sigma; a second difference's variance is
+    // 1.5 times the points'.
+    Ok(Some(*median / 0.6745 / 1.5f64.sqrt()))
+}
+
+/// The fewest grid triplets on the ring [`rim_noise_mm`] measures the noise from.
+pub const NOISE_MIN_TRIPLETS: usize = 50;
+
+/// The fraction of the posed outline that the scan's frame holds: of the along-side bins
+/// [`FitQuality::coverage`] counts, those whose point on the outline projects inside the
+/// frame of the pinhole the grid's points lie on ([`GridCamera::fit`]). On a close view the
+/// frame cuts the rim, and the bins beyond it hold no rim point whether the pose is right or
+/// not; `coverage / in_view` is the coverage of the part the scan could show.
+///
+/// `points`: the scan row-major, `width` points a row, zeros missing. `None` when no pinhole
+/// fits the grid or the outline has no bins; errors only on an invalid bin.
+pub fn outline_in_view(
+    points: &[[f32; 3]],
+    width: usize,
+    pose: &Pose,
+    bin: &BinBox,
+    cfg: &RefineConfig,
+) -> Result<Option<f64>, GeomError> {
+    let geo = Geometry::new(bin)?;
+    let Some(cam) = GridCamera::fit(points, width, cfg.fine_max_points) else {
+        return Ok(None);
+    };
+    let rot = pose.rotation.matrix();
+    let (mut seen, mut total) = (0usize, 0usize);
+    for (side, &(axis, sign, half_n, _)) in geo.sides().iter().enumerate() {
+        let Some(bins) = SideBins::new(&geo, side, 3.0, cfg.ring_inner_mm, cfg) else {
+            continue;
+        };
+        for k in 0..bins.count {
+            let (n, a) = (sign * half_n, bins.centre(k));
+            let b = if axis == 0 {
+                Vector3::new(n, a, geo.top_z)
+            } else {
+                Vector3::new(a, n, geo.top_z)
+            };
+            total += 1;
+            seen += usize::from(cam.in_frame(&(rot * b + pose.translation_mm)));
+        }
+    }
+    Ok((total > 0).then(|| seen as f64 / total as f64))
+}
+
+/// [`FitQuality::score`] with the residuals' scale widened to `sigma_mm` (from the
+/// configuration's [`RefineConfig::score_sigma_mm`]; never narrowed): the score a fit would
+/// have had if the scale had been `sigma_mm` from the start.
+pub fn score_at_sigma(fit: &FitQuality, cfg: &RefineConfig, sigma_mm: f64) -> f64 {
+    let s = cfg.score_sigma_mm;
+    if sigma_mm.is_nan() || s.is_nan() || sigma_mm <= s || s <= 0.0 {
+        return fit.score;
+    }
+    let r2 = fit.inlier_rms_mm.powi(2) + fit.boundary_rms_mm.powi(2);
+    // score = rest * exp(-r2 / (2 s^2)); the rest times exp(-r2 / (2 sigma^2)).
+    let rest_log = fit.score.ln() + r2 / (2.0 * s * s);
+    if fit.score <= 0.0 || !rest_log.is_finite() {
+        return fit.score;
+    }
+    (rest_log - r2 / (2.0 * sigma_mm * sigma_mm)).exp().min(1.0)
 }
 
 fn score_geo(points: &[[f32; 3]], pose: &Pose, geo: &Geometry, cfg: &RefineConfig) -> FitQuality {

@@ -2,7 +2,10 @@
 //! Refinement against synthetic point sets: a bin's rim, walls, floor and clutter sampled
 //! analytically, seen by a camera looking down.
 
-use binpose_geom::refine::{refine_pose, score_pose, BinBox, RefineConfig};
+use binpose_geom::refine::{
+    outline_in_view, refine_pose, rim_noise_mm, score_at_sigma, score_pose, BinBox, FitQuality,
+    RefineConfig,
+};
 use binpose_geom::topsize::{refine_pose_free_size, top_guess_from_segments};
 use binpose_geom::{BinDimensions, GeomError, Pose};
 use nalgebra::{Point3, Rotation3, Vector2, Vector3};
@@ -757,4 +760,111 @@ fn a_guess_near_the_plausible_limits_still_gives_a_fit() {
         let out = refine_pose_free_size(&pts, 0, &gt, &g, &cfg);
         assert!(out.is_ok(), "{guess:?}: {out:?}");
     }
+}
+
+/// [`scene`] rendered on an 800 x 600 grid (focal 700 px), with Gaussian depth noise of
+/// `sigma` mm along each pixel's ray.
+fn noisy_grid(sigma: f64, seed: u64) -> (Vec<[f32; 3]>, usize) {
+    let pts = scene(&bin(), &truth(), 1.0, false, seed);
+    let (mut cloud, width) = structured(&pts, 700.0, (800, 600), 0..800, 0..600);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 1);
+    for p in cloud.iter_mut().filter(|p| p[2] > 0.0) {
+        // Box-Muller.
+        let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-12), rng.random());
+        let n = sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        let s = (1.0 + n / f64::from(p[2])) as f32;
+        *p = [p[0] * s, p[1] * s, p[2] * s];
+    }
+    (cloud, width)
+}
+
+/// The rim's noise from the grid's second differences: near the depth noise added, at the
+/// true pose and at one 30 mm and 2 degrees off alike (the estimate does not need the pose
+/// to be right), near 0 without noise; `None` off a grid.
+#[test]
+fn rim_noise_measures_the_depth_noise_whatever_the_pose() {
+    let cfg = RefineConfig::default();
+    let gt = truth();
+    let off = perturb(&gt, 30.0, 2.0, &mut ChaCha8Rng::seed_from_u64(4));
+    let (clean, width) = noisy_grid(0.0, 21);
+    let n0 = rim_noise_mm(&clean, width, &gt, &bin(), &cfg)
+        .unwrap()
+        .unwrap();
+    // (The scene's own +-0.4 mm, thinned by the nearest point per pixel.)
+    assert!(n0 < 0.4, "noiseless: {n0}");
+    for sigma in [1.0, 2.5] {
+        let (cloud, width) = noisy_grid(sigma, 22);
+        for pose in [gt, off] {
+            let n = rim_noise_mm(&cloud, width, &pose, &bin(), &cfg)
+                .unwrap()
+                .unwrap();
+            // Along the bin's axis, about 10 degrees off the rays.
+            assert!(
+                (n - sigma).abs() < 0.15 * sigma + 0.1,
+                "sigma {sigma}: {n} mm"
+            );
+        }
+    }
+    // Not a grid of that width; a grid too small.
+    assert_eq!(
+        rim_noise_mm(&clean, width + 1, &gt, &bin(), &cfg).unwrap(),
+        None
+    );
+    assert_eq!(
+        rim_noise_mm(&clean[..2 * width], width, &gt, &bin(), &cfg).unwrap(),
+        None
+    );
+}
+
+/// The score at a wider scale: the residual term's, and only it, recomputed; never narrowed.
+#[test]
+fn score_at_a_wider_sigma_rescales_the_residual_term() {
+    let cfg = RefineConfig::default();
+    let s = cfg.score_sigma_mm;
+    let (rest, inlier, boundary) = (0.9, 2.4, 2.0);
+    let r2: f64 = inlier * inlier + boundary * boundary;
+    let fit = FitQuality {
+        inlier_rms_mm: inlier,
+        boundary_rms_mm: boundary,
+        rim_inliers: 1000,
+        wall_inliers: 0,
+        coverage: 0.95,
+        edge_drop: 1.0,
+        score: rest * (-r2 / (2.0 * s * s)).exp(),
+    };
+    let wide = score_at_sigma(&fit, &cfg, 2.0 * s);
+    let want = rest * (-r2 / (8.0 * s * s)).exp();
+    assert!((wide - want).abs() < 1e-12, "{wide} vs {want}");
+    assert!(wide > fit.score);
+    for narrow in [s, 0.5 * s, 0.0, f64::NAN] {
+        assert_eq!(score_at_sigma(&fit, &cfg, narrow), fit.score);
+    }
+    let zero = FitQuality { score: 0.0, ..fit };
+    assert_eq!(score_at_sigma(&zero, &cfg, 10.0 * s), 0.0);
+}
+
+/// The outline's part inside the frame: all of it on the whole grid, about half with the frame
+/// cut through the rim's centre (any line through a rectangle's centre halves its outline),
+/// none of a pose moved 2 m aside; `None` off a grid.
+#[test]
+fn outline_in_view_is_the_part_the_frame_holds() {
+    let cfg = RefineConfig::default();
+    let gt = truth();
+    let pts = scene(&bin(), &gt, 1.0, false, 31);
+    let (full, width) = structured(&pts, 700.0, (800, 600), 0..800, 0..600);
+    let in_view = |cloud: &[[f32; 3]], width: usize, pose: &Pose| {
+        outline_in_view(cloud, width, pose, &bin(), &cfg).unwrap()
+    };
+    assert_eq!(in_view(&full, width, &gt), Some(1.0));
+    let c = gt.rotation * Vector3::new(0.0, 0.0, 125.0) + gt.translation_mm;
+    let u0 = (700.0 * c.x / c.z + 400.0).round() as usize;
+    let (cut, cut_width) = structured(&pts, 700.0, (800, 600), 0..u0, 0..600);
+    let half = in_view(&cut, cut_width, &gt).unwrap();
+    assert!((half - 0.5).abs() < 0.08, "cut at column {u0}: {half}");
+    let aside = Pose::new(
+        gt.rotation,
+        gt.translation_mm + Vector3::new(2000.0, 0.0, 0.0),
+    );
+    assert_eq!(in_view(&full, width, &aside), Some(0.0));
+    assert_eq!(in_view(&full, width + 1, &gt), None);
 }
