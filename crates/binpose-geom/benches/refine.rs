@@ -1,10 +1,12 @@
 #![allow(clippy::unwrap_used, missing_docs)]
 //! Time per refinement of a ray-cast scan of a bin (walls 6 mm, a box of clutter, the floor),
-//! at the working size 516 x 386 and at the full sensor 2064 x 1544, started 5 cm / 12 deg off.
+//! at the working size 516 x 386 and at the full sensor 2064 x 1544, started 5 cm / 12 deg off;
+//! and the reliability flag's measures of the scan at the found pose (its noise on the rim, the
+//! outline's part in the frame).
 
 use std::hint::black_box;
 
-use binpose_geom::refine::{refine_pose, RefineConfig};
+use binpose_geom::refine::{outline_in_view, refine_pose, rim_noise_mm, RefineConfig};
 use binpose_geom::topsize::refine_pose_free_size;
 use binpose_geom::{BinDimensions, Pose};
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -106,6 +108,18 @@ fn bench(c: &mut Criterion) {
         );
         c.bench_function(&format!("refine_pose_free_size/{w}x{h}"), |b| {
             b.iter(|| refine_pose_free_size(black_box(&pts), w, &start, &guess, &cfg).unwrap())
+        });
+        // The reliability flag's measures, once per pose returned.
+        assert!(rim_noise_mm(&pts, w, &gt, &bin, &cfg).unwrap().is_some());
+        assert_eq!(
+            outline_in_view(&pts, w, &gt, &bin, &cfg).unwrap(),
+            Some(1.0)
+        );
+        c.bench_function(&format!("rim_noise_mm/{w}x{h}"), |b| {
+            b.iter(|| rim_noise_mm(black_box(&pts), w, &gt, &bin, &cfg).unwrap())
+        });
+        c.bench_function(&format!("outline_in_view/{w}x{h}"), |b| {
+            b.iter(|| outline_in_view(black_box(&pts), w, &gt, &bin, &cfg).unwrap())
         });
         // The weak-fit path's worst case: a start 25 cm off, on the floor beside the bin,
         // where no hypothesis fits well and every offset round runs.

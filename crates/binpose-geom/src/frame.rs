@@ -51,25 +51,23 @@ impl GridCamera {
             .sqrt()
             .ceil() as usize)
             .clamp(1, width.max(height));
-        let rays = || {
-            (0..height).step_by(stride).flat_map(move |r| {
-                (0..width).step_by(stride).filter_map(move |c| {
-                    let p = points[r * width + c];
-                    let ok = p.iter().all(|v| v.is_finite()) && p[2] > 0.0;
-                    ok.then(|| {
-                        let z = f64::from(p[2]);
-                        (c as f64, r as f64, f64::from(p[0]) / z, f64::from(p[1]) / z)
-                    })
-                })
-            })
-        };
-        let n = rays().count();
+        let mut rays = Vec::with_capacity(max_points.min(points.len()) + width + height);
+        for r in (0..height).step_by(stride) {
+            for c in (0..width).step_by(stride) {
+                let p = points[r * width + c];
+                if p.iter().all(|v| v.is_finite()) && p[2] > 0.0 {
+                    let z = f64::from(p[2]);
+                    rays.push((c as f64, r as f64, f64::from(p[0]) / z, f64::from(p[1]) / z));
+                }
+            }
+        }
+        let n = rays.len();
         if n < GRID_CAMERA_MIN_POINTS {
             return None;
         }
         let nf = n as f64;
         let (mut su, mut sv, mut sa, mut sb) = (0.0, 0.0, 0.0, 0.0);
-        for (u, v, a, b) in rays() {
+        for &(u, v, a, b) in &rays {
             su += u;
             sv += v;
             sa += a;
@@ -77,7 +75,7 @@ impl GridCamera {
         }
         let (mu, mv, ma, mb) = (su / nf, sv / nf, sa / nf, sb / nf);
         let (mut saa, mut sbb, mut sau, mut sbv) = (0.0, 0.0, 0.0, 0.0);
-        for (u, v, a, b) in rays() {
+        for &(u, v, a, b) in &rays {
             saa += (a - ma) * (a - ma);
             sbb += (b - mb) * (b - mb);
             sau += (a - ma) * (u - mu);
@@ -91,7 +89,7 @@ impl GridCamera {
         let (fx, fy) = (sau / saa, sbv / sbb);
         let (cx, cy) = (mu - fx * ma, mv - fy * mb);
         let mut se = 0.0;
-        for (u, v, a, b) in rays() {
+        for &(u, v, a, b) in &rays {
             se += (u - fx * a - cx).powi(2) + (v - fy * b - cy).powi(2);
         }
         let rms_px = (se / (2.0 * nf)).sqrt();
