@@ -300,12 +300,13 @@ fn markdown(m: &MarkdownInput<'_>) -> String {
          the EXR is not counted), the network (resize, normalise, forward) plus the solver for \
          LeTR 3D, on this machine with the default thread count; a refined row includes the \
          time of the method it starts from. Flagged: poses `predict` marks unreliable (fit \
-         score and rim coverage below the thresholds of `binpose::pipeline`; an unrefined pose \
-         is scored against the scan too and is never that close; `-`: the baselines' runs are \
-         not scored).\n\n\
+         score and rim coverage, at the scan's noise and over the outline in its frame, below \
+         the thresholds of `binpose::pipeline`; an unrefined pose is scored against the scan \
+         too and is never that close; `-`: the baselines' runs are not scored).\n\n\
          Tuned on what: every threshold and design choice (the network's levers and stopping \
          point, the refinement's bands and search, the robust solver, the reliability \
-         thresholds) was set on the validation split (`synth_val_*`, master seed 0); the default \
+         thresholds) was set on the validation split (`synth_val_*`, master seed 0; the \
+         refinement's and the flag's also on the stress sets' validation twins); the default \
          test split is rendered with its own seed (`TEST_SEED` in `xtask/src/defaults.rs`), \
          never used in development, and was run only for these figures.\n"
     );

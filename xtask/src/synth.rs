@@ -653,6 +653,16 @@ mod tests {
         assert_close(&e, &err, 0.3, None);
     }
 
+    /// The shipped network's four segments (mm) and scores on view 6 of scene 5 of the close
+    /// views' 15-scene validation twin.
+    const CLOSE_5_6_SEGMENTS: [[f64; 6]; 4] = [
+        [277.241, 310.830, 796.877, -124.609, 291.733, 964.411],
+        [352.012, -156.003, 831.876, -41.573, -187.573, 990.854],
+        [365.717, -163.718, 830.757, 284.177, 323.969, 793.368],
+        [-35.435, -186.467, 985.971, -123.581, 288.221, 958.088],
+    ];
+    const CLOSE_5_6_SCORES: [f64; 4] = [1.0, 0.99999997, 0.99999991, 0.99999949];
+
     /// View 6 of scene 5 of the close views' 15-scene validation twin: a 520 x 451 mm bin
     /// less than a metre away, the frame cutting its rim on two sides, and the shipped
     /// network's four segments on that view, with the bin's top given exactly. The given top
@@ -664,16 +674,34 @@ mod tests {
     #[test]
     fn a_given_top_is_not_replaced_by_sides_the_frame_cut_short() {
         let sample = twin_view(Stress::Close, 15, 5, 6);
-        let segments_mm = vec![
-            [277.241, 310.830, 796.877, -124.609, 291.733, 964.411],
-            [352.012, -156.003, 831.876, -41.573, -187.573, 990.854],
-            [365.717, -163.718, 830.757, 284.177, 323.969, 793.368],
-            [-35.435, -186.467, 985.971, -123.581, 288.221, 958.088],
-        ];
-        let scores = vec![1.0, 0.99999997, 0.99999991, 0.99999949];
+        let (segments_mm, scores) = (CLOSE_5_6_SEGMENTS.to_vec(), CLOSE_5_6_SCORES.to_vec());
         let [l, w, _] = sample.truth.bin_dims_mm;
         let (e, err) = solve_scored(&sample, segments_mm, scores, Some([l, w]));
         assert_close(&e, &err, 0.3, Some(([l, w], 4.0)));
+    }
+
+    /// The same view with the height alone: the top measured on the scan is 449 x 375 mm (the
+    /// frame cut both sides), and the pose lies 7 cm off, turned 90 degrees. 0.91 of its
+    /// outline is in the frame, and the rim covers 0.78 of that part: the frame is not why the
+    /// rest is missing, so the flag counts the whole outline (`RELIABLE_MIN_COVERAGE_IN_VIEW`
+    /// in the pipeline) and the pose stays flagged; counted over the part in the frame it
+    /// passed (0.78 coverage, score 0.78 at the scan's noise).
+    #[test]
+    fn a_measured_top_with_rim_missing_inside_the_frame_stays_flagged() {
+        let sample = twin_view(Stress::Close, 15, 5, 6);
+        let (segments_mm, scores) = (CLOSE_5_6_SEGMENTS.to_vec(), CLOSE_5_6_SCORES.to_vec());
+        let (e, err) = solve_scored(&sample, segments_mm, scores, None);
+        let (fit, in_view) = (e.fit.unwrap(), e.in_view.unwrap());
+        assert!(
+            err.e_te_cm > 5.0 && in_view > 0.5 && fit.coverage >= 0.7,
+            "{:.2} cm, fit {fit:?}, in view {in_view}",
+            err.e_te_cm
+        );
+        assert!(
+            !e.reliable,
+            "{:.2} cm, fit {fit:?}, in view {in_view}",
+            err.e_te_cm
+        );
     }
 
     /// Four views of the close views' 15-scene validation twin, each bin's rim cut by the frame,
@@ -752,6 +780,34 @@ mod tests {
             let (e, err) = solve_scored(&sample, segments_mm.to_vec(), scores.to_vec(), Some(top));
             assert_close(&e, &err, limit, None);
         }
+    }
+
+    /// View 17 of scene 0 of the close views' five-scene validation twin: a 710 x 350 mm bin
+    /// under a metre away, a third of its outline beyond the frame, the top given exactly, and
+    /// the shipped network's four segments on that view. The pose is right (0.005 cm off), but
+    /// its rim covers 64% of the outline and it scored 0.57: flagged. The flag now counts the
+    /// coverage of the outline's part inside the frame (`RELIABLE_MIN_IN_VIEW` in the
+    /// pipeline), where the rim covers all of it.
+    #[test]
+    fn a_right_pose_whose_rim_the_frame_cuts_is_reliable() {
+        let sample = twin_view(Stress::Close, 5, 0, 17);
+        let segments_mm = vec![
+            [287.675, -346.427, 1137.558, -78.479, 137.063, 843.303],
+            [47.231, -560.908, 1014.220, -306.880, -78.952, 730.682],
+            [-97.771, 147.132, 843.802, -307.216, -69.918, 727.067],
+            [295.286, -349.070, 1142.741, 55.954, -580.259, 1012.610],
+        ];
+        let scores = vec![1.0, 1.0, 1.0, 0.99999955];
+        let [l, w, _] = sample.truth.bin_dims_mm;
+        let (e, err) = solve_scored(&sample, segments_mm, scores, Some([l, w]));
+        assert_close(&e, &err, 0.3, None);
+        let fit = e.fit.unwrap();
+        let in_view = e.in_view.unwrap();
+        assert!(
+            fit.coverage < 0.7 && in_view < 0.7,
+            "{fit:?}, in view {in_view}"
+        );
+        assert!(e.reliable, "fit {fit:?}, in view {in_view}");
     }
 
     /// View 0 of scene 2 of the default validation split: a long, narrow bin (625 x 206 mm),

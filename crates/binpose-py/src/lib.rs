@@ -382,6 +382,28 @@ impl Prediction {
         self.report.support_mm
     }
 
+    /// The scan's depth noise on the posed rim, mm (one standard deviation), or None when the
+    /// top size is unknown or too few rim points lie on the grid.
+    #[getter]
+    fn noise_mm(&self) -> Option<f64> {
+        self.report.noise_mm
+    }
+
+    /// The fraction of the posed outline inside the scan's frame, or None when the top size
+    /// is unknown or the scan's grid is not one camera's image.
+    #[getter]
+    fn in_view(&self) -> Option<f64> {
+        self.report.in_view
+    }
+
+    /// The score `reliable` compares with 0.7 (the fit score with its scale widened to three
+    /// times `noise_mm` where that exceeds 3 mm and, with at least half the outline in the frame,
+    /// its coverage counted over that part), or None when the top size is unknown.
+    #[getter]
+    fn reliability_score(&self) -> Option<f64> {
+        self.report.reliability_score
+    }
+
     /// A warning about the estimate, or None.
     #[getter]
     fn note(&self) -> Option<String> {

@@ -86,6 +86,11 @@ def test_predict_equals_cli_json(cli, tmp_path, scans, est, with_top):
         assert p.residual_mm == pytest.approx(want["residual_mm"])
         assert p.top_source == want["top_source"]["kind"]
         assert p.support_mm == (None if want["support_mm"] is None else pytest.approx(want["support_mm"]))
+        assert p.noise_mm == (None if want["noise_mm"] is None else pytest.approx(want["noise_mm"]))
+        assert p.in_view == (None if want["in_view"] is None else pytest.approx(want["in_view"]))
+        assert p.reliability_score == (
+            None if want["reliability_score"] is None else pytest.approx(want["reliability_score"])
+        )
         if with_top:
             assert p.top_mm == pytest.approx(sorted(top, reverse=True))
 

@@ -13,7 +13,7 @@ use nalgebra::{Matrix3, Vector3};
 use pose_metrics::{pose_errors, PoseErrors};
 use serde::Serialize;
 
-use crate::pipeline::{solve, BinSize, Detections, Estimator, SolverKind};
+use crate::pipeline::{reliability_score, solve, BinSize, Detections, Estimator, SolverKind};
 use crate::render::{draw_scan, Overlay};
 
 /// The outcome of one solver on one scan.
@@ -46,6 +46,13 @@ pub struct Quality {
     /// The posed bottom's height above the support beside the bin (mm), when the scan shows
     /// one (`Estimate::support_mm`).
     pub support_mm: Option<f64>,
+    /// The scan's noise on the posed rim (mm, `Estimate::noise_mm`), when measured.
+    pub noise_mm: Option<f64>,
+    /// The fraction of the posed outline in the scan's frame (`Estimate::in_view`), when
+    /// known.
+    pub in_view: Option<f64>,
+    /// The score the reliability flag compared (`pipeline::reliability_score`), when scored.
+    pub reliability_score: Option<f64>,
 }
 
 /// What the solvers are told of the bin's size in an evaluation.
@@ -193,6 +200,11 @@ pub fn evaluate_with(
                                 coverage: e.fit.map(|f| f.coverage),
                                 top_mm: e.top_mm,
                                 support_mm: e.support_mm,
+                                noise_mm: e.noise_mm,
+                                in_view: e.in_view,
+                                reliability_score: e
+                                    .fit
+                                    .map(|f| reliability_score(&f, e.noise_mm, e.in_view)),
                             },
                         },
                         Err(err) => SolverOutcome::Failed(format!("errors: {err}")),
@@ -517,7 +529,7 @@ fn csv_field(s: &str) -> String {
 
 /// The CSV columns after the method's name.
 const CSV_TAIL: &str =
-    "e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,fit_score,coverage,reliable,top_length_mm,top_width_mm,support_mm,failure";
+    "e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,fit_score,coverage,reliable,top_length_mm,top_width_mm,support_mm,noise_mm,in_view,reliability_score,failure";
 
 /// One per-scan CSV row: `scene,scan_id,name,` then [`CSV_TAIL`].
 fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverOutcome, ms: f64) {
@@ -529,7 +541,7 @@ fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverO
             residual_mm,
             quality,
         } => out.push_str(&format!(
-            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},{},{},{},{},{},{},\n",
+            "{scene},{scan_id},{name},{:.4},{:.4},{:.4},{residual_mm:.3},{ms:.2},{},{},{},{},{},{},{},{},{},\n",
             errors.e_te_cm,
             errors.e_re_deg,
             errors.e_re_nosym_deg,
@@ -539,9 +551,12 @@ fn csv_row(out: &mut String, scene: &str, scan_id: &str, name: &str, o: &SolverO
             opt(quality.top_mm.map(|t| t[0]), 1),
             opt(quality.top_mm.map(|t| t[1]), 1),
             opt(quality.support_mm, 1),
+            opt(quality.noise_mm, 3),
+            opt(quality.in_view, 4),
+            opt(quality.reliability_score, 4),
         )),
         SolverOutcome::Failed(why) => out.push_str(&format!(
-            "{scene},{scan_id},{name},,,,,{ms:.2},,,,,,,{}\n",
+            "{scene},{scan_id},{name},,,,,{ms:.2},,,,,,,,,,{}\n",
             csv_field(why)
         )),
     }

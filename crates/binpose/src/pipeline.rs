@@ -7,7 +7,10 @@ use bin_cloud::augment::crop_resize;
 use bin_cloud::resize::Region;
 use bin_cloud::{Normalization, StructuredCloud};
 use binpose_classic::{rim_rectangles, ClassicConfig};
-use binpose_geom::refine::{fit_points, refine_pose, score_pose, FitQuality, RefineConfig};
+use binpose_geom::refine::{
+    fit_points, outline_in_view, refine_pose, rim_noise_mm, score_at_sigma, score_pose, FitQuality,
+    RefineConfig,
+};
 use binpose_geom::robust::{robust_pose_from_segments, RobustConfig};
 use binpose_geom::topsize::{
     refine_pose_free_size_with, take_off_ledge, top_guess_from_segments, FreeSizeOptions,
@@ -126,6 +129,12 @@ pub enum TopSource {
 }
 
 impl TopSource {
+    /// Whether this is a top measured on the scan with an axis not measured (a side out of
+    /// view; `false` for any other source).
+    pub fn axis_not_measured(self) -> bool {
+        matches!(self, TopSource::Scan { measured } if !(measured[0] && measured[1]))
+    }
+
     /// The name of the variant, as the JSON's `kind`.
     pub fn kind(self) -> &'static str {
         match self {
@@ -167,6 +176,14 @@ pub struct Estimate {
     /// [`RELIABLE_MAX_SINK_MM`]); `None` when the scan shows no support there (out of view, a
     /// stand narrower than the bin) or the top size is unknown.
     pub support_mm: Option<f64>,
+    /// The scan's depth noise on the posed rim (mm, [`rim_noise_mm`]); `None` without a top
+    /// size or with too few rim points on the grid. The reliability flag's score widens its
+    /// scale with it ([`RELIABLE_NOISE_SIGMAS`]).
+    pub noise_mm: Option<f64>,
+    /// The fraction of the posed outline inside the scan's frame ([`outline_in_view`]);
+    /// `None` without a top size or when the scan's grid is not one camera's image. The
+    /// reliability flag counts the coverage of that part ([`RELIABLE_MIN_IN_VIEW`]).
+    pub in_view: Option<f64>,
 }
 
 /// A pose is reliable when the rim's fit score ([`FitQuality::score`]) is at least this...
@@ -188,9 +205,103 @@ pub fn sinks(support_mm: Option<f64>) -> bool {
     support_mm.is_some_and(|s| s < -RELIABLE_MAX_SINK_MM)
 }
 
-/// Whether a fit passes the reliability thresholds.
+/// The reliability flag's score takes the residuals' scale as the larger of the fit score's
+/// own ([`RefineConfig::score_sigma_mm`], 3 mm) and this many times the scan's noise on the
+/// rim ([`Estimate::noise_mm`]): on a noisy scan (a dark bin, a far view) a right pose's rim
+/// points scatter by the noise, which the fit score alone counts as misfit. Tuned on the
+/// validation split and the stress sets' validation twins.
+pub const RELIABLE_NOISE_SIGMAS: f64 = 3.0;
+
+/// The reliability flag counts the coverage of the outline's part inside the scan's frame
+/// ([`Estimate::in_view`]: `coverage / in_view`, at most 1) when at least this fraction of the
+/// outline is in the frame, and the coverage of the whole outline otherwise: on a close view
+/// the frame cuts the rim, and the rim beyond the frame is missing whether the pose is right
+/// or not. (A pose with most of its outline out of the frame is judged on the whole outline:
+/// a small part in view says little of where the rest lies.) Tuned on the validation split and
+/// the stress sets' validation twins.
+pub const RELIABLE_MIN_IN_VIEW: f64 = 0.5;
+
+/// ... and when the part in the frame is itself covered at least this much: where the rim is
+/// missing inside the frame too, the frame is not why it is missing (on the 15-scene close
+/// twin, height only, a top measured on the scan 7 cm and 90 degrees off had 0.91 of its
+/// outline in the frame and that part covered 0.78; the right poses whose rim the frame cuts
+/// cover their part in the frame 0.98-1.0). Tuned on the validation twins.
+pub const RELIABLE_MIN_COVERAGE_IN_VIEW: f64 = 0.8;
+
+/// Whether a fit passes the reliability thresholds, the scan's noise and frame unknown (the
+/// fit score as it is: the pipeline's choices between fits use this).
 pub fn is_reliable(fit: Option<&FitQuality>) -> bool {
-    fit.is_some_and(|f| f.score >= RELIABLE_MIN_SCORE && f.coverage >= RELIABLE_MIN_COVERAGE)
+    is_reliable_at(fit, None, None)
+}
+
+/// The coverage the reliability flag compares with [`RELIABLE_MIN_COVERAGE`]: of the
+/// outline's part in the frame, where at least [`RELIABLE_MIN_IN_VIEW`] of it is
+/// (`in_view`, [`Estimate::in_view`]) and that part is covered at least
+/// [`RELIABLE_MIN_COVERAGE_IN_VIEW`], else of the whole outline.
+pub fn reliability_coverage(fit: &FitQuality, in_view: Option<f64>) -> f64 {
+    match in_view {
+        Some(f) if f >= RELIABLE_MIN_IN_VIEW => {
+            let in_frame = (fit.coverage / f).min(1.0);
+            if in_frame >= RELIABLE_MIN_COVERAGE_IN_VIEW {
+                in_frame
+            } else {
+                fit.coverage
+            }
+        }
+        _ => fit.coverage,
+    }
+}
+
+/// The score the reliability flag compares with [`RELIABLE_MIN_SCORE`]: the fit score with
+/// its scale widened to [`RELIABLE_NOISE_SIGMAS`] times `noise_mm` where that is wider, and
+/// its coverage factor the [`reliability_coverage`].
+pub fn reliability_score(fit: &FitQuality, noise_mm: Option<f64>, in_view: Option<f64>) -> f64 {
+    let score = match noise_mm {
+        Some(n) if n.is_finite() => {
+            score_at_sigma(fit, &RefineConfig::default(), RELIABLE_NOISE_SIGMAS * n)
+        }
+        _ => fit.score,
+    };
+    if fit.coverage > 0.0 {
+        (score * reliability_coverage(fit, in_view) / fit.coverage).min(1.0)
+    } else {
+        score
+    }
+}
+
+/// Whether a fit passes the reliability thresholds on a scan with noise `noise_mm` on the rim
+/// and `in_view` of the outline in its frame ([`reliability_score`],
+/// [`reliability_coverage`]).
+pub fn is_reliable_at(
+    fit: Option<&FitQuality>,
+    noise_mm: Option<f64>,
+    in_view: Option<f64>,
+) -> bool {
+    fit.is_some_and(|f| {
+        reliability_score(f, noise_mm, in_view) >= RELIABLE_MIN_SCORE
+            && reliability_coverage(f, in_view) >= RELIABLE_MIN_COVERAGE
+    })
+}
+
+/// What the scan shows of its own limits around a bin `top` x `height_mm` at `pose`: its
+/// noise on the rim ([`rim_noise_mm`]) and the fraction of the outline inside its frame
+/// ([`outline_in_view`]), each `None` where not measurable.
+fn rim_view(
+    cloud: &StructuredCloud,
+    pose: &Pose,
+    top: [f64; 2],
+    height_mm: f64,
+) -> (Option<f64>, Option<f64>) {
+    let Ok(bin) = BinDimensions::new(top[0], top[1], height_mm) else {
+        return (None, None);
+    };
+    let (points, width, cfg) = (cloud.points(), cloud.width(), RefineConfig::default());
+    (
+        rim_noise_mm(points, width, pose, &bin, &cfg).ok().flatten(),
+        outline_in_view(points, width, pose, &bin, &cfg)
+            .ok()
+            .flatten(),
+    )
 }
 
 /// A loaded model, ready to run on scans.
@@ -727,6 +838,8 @@ pub fn solve(
                     reliable: false,
                     note: None,
                     support_mm: None,
+                    noise_mm: None,
+                    in_view: None,
                 },
             )
         }
@@ -750,6 +863,8 @@ pub fn solve(
                     reliable: false,
                     note: None,
                     support_mm: None,
+                    noise_mm: None,
+                    in_view: None,
                 },
             )
         }
@@ -946,7 +1061,10 @@ fn scored(cloud: &StructuredCloud, height_mm: f64, mut e: Estimate) -> Estimate 
             }
         }
     }
-    e.reliable = is_reliable(e.fit.as_ref());
+    if let Some(top) = e.top_mm {
+        (e.noise_mm, e.in_view) = rim_view(cloud, &e.pose, top, height_mm);
+    }
+    e.reliable = is_reliable_at(e.fit.as_ref(), e.noise_mm, e.in_view);
     e
 }
 
@@ -1120,6 +1238,7 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         }
         _ => note,
     };
+    let (noise_mm, in_view) = rim_view(cloud, &r.pose, top, size.height_mm);
     Ok(Estimate {
         pose: r.pose,
         solver: SolverKind::Refined,
@@ -1127,14 +1246,17 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         top_mm: Some(top),
         top_source,
         fit: Some(r.fit),
-        // A top axis not measured on the scan (a side out of view) leaves the centre along it
-        // to the segments' guess, and a pose sunk into the support sits below the rim: neither
-        // is reliable.
-        reliable: is_reliable(Some(&r.fit))
-            && !matches!(top_source, TopSource::Scan { measured } if !(measured[0] && measured[1]))
+        // Without a given top, an axis not measured on the scan (a side out of view) leaves
+        // the centre along it to the segments' guess, and a pose sunk into the support sits
+        // below the rim: neither is reliable. (With a given top, such an axis keeps the given
+        // side, placed from the side in view, as under the given top itself.)
+        reliable: is_reliable_at(Some(&r.fit), noise_mm, in_view)
+            && (size.top_mm.is_some() || !top_source.axis_not_measured())
             && !sinks(support),
         note,
         support_mm: support,
+        noise_mm,
+        in_view,
     })
 }
 
@@ -1784,6 +1906,40 @@ pub fn rim_residual_mm(pose: &Pose, segments: &[Segment3], size: &BinSize) -> f6
 mod tests {
     use super::*;
 
+    /// The flag's score and coverage: a fit with 2 mm residuals on both terms covering 64% of
+    /// its outline, 64% of which is in the frame. Counted over the whole outline at the fit
+    /// score's 3 mm it is flagged; the part in the frame alone lifts the coverage to 1 but not
+    /// the score (0.64); with the scan's noise at 1.5 mm as well (scale 4.5 mm) it passes
+    /// (0.82). Under half the outline in the frame, or that part covered under 0.8, the whole
+    /// outline counts.
+    #[test]
+    fn the_flag_counts_the_outline_in_the_frame_at_the_scans_noise() {
+        let fit = FitQuality {
+            inlier_rms_mm: 2.0,
+            boundary_rms_mm: 2.0,
+            rim_inliers: 500,
+            wall_inliers: 0,
+            coverage: 0.64,
+            edge_drop: 1.0,
+            score: 0.64 * (-8.0f64 / 18.0).exp(),
+        };
+        assert!(!is_reliable(Some(&fit)));
+        assert!((reliability_coverage(&fit, Some(0.64)) - 1.0).abs() < 1e-12);
+        let framed = reliability_score(&fit, None, Some(0.64));
+        assert!((framed - (-8.0f64 / 18.0).exp()).abs() < 1e-12, "{framed}");
+        assert!(!is_reliable_at(Some(&fit), None, Some(0.64)));
+        let both = reliability_score(&fit, Some(1.5), Some(0.64));
+        assert!((both - (-8.0f64 / 40.5).exp()).abs() < 1e-12, "{both}");
+        assert!(is_reliable_at(Some(&fit), Some(1.5), Some(0.64)));
+        assert!(!is_reliable_at(Some(&fit), Some(1.5), None));
+        // Half the outline in the frame is the floor; that part covered 0.8 is the floor.
+        assert_eq!(reliability_coverage(&fit, Some(0.45)), 0.64);
+        assert_eq!(reliability_coverage(&fit, Some(0.82)), 0.64);
+        assert!(reliability_coverage(&fit, Some(0.79)) > 0.8);
+        // A noise under a third of the fit score's scale changes nothing.
+        assert_eq!(reliability_score(&fit, Some(0.9), None), fit.score);
+    }
+
     /// A top-down grid (4 mm pitch) over a floor 1.5 m from the camera: an open bin 400 x 300
     /// mm, 200 mm high, whose 15 mm rim surrounds its floor 20 mm above the ground, and a
     /// closed box 150 x 100 mm of the same height (its lid at the rim's height, a solid face
@@ -1936,6 +2092,8 @@ mod tests {
                 reliable: true,
                 note: None,
                 support_mm: None,
+                noise_mm: None,
+                in_view: None,
             };
             supported(&cloud, 200.0, e).reliable
         };

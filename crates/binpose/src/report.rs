@@ -6,7 +6,7 @@ use std::path::Path;
 use binpose_geom::refine::FitQuality;
 use serde::Serialize;
 
-use crate::pipeline::{BinSize, Detections, Estimate, TopSource};
+use crate::pipeline::{reliability_score, BinSize, Detections, Estimate, TopSource};
 
 /// One detected segment.
 #[derive(Clone, Debug, Serialize)]
@@ -54,6 +54,16 @@ pub struct Prediction {
     /// Height of the posed bin's lowest bottom corner above the support the scan shows beside
     /// it (mm; absent when none is seen): more than 5 mm below 0, the pose is not reliable.
     pub support_mm: Option<f64>,
+    /// The scan's depth noise on the posed rim (mm, one standard deviation; absent when the top
+    /// size is unknown or too few rim points lie on the grid).
+    pub noise_mm: Option<f64>,
+    /// The fraction of the posed outline inside the scan's frame (absent when the top size is
+    /// unknown or the scan's grid is not one camera's image).
+    pub in_view: Option<f64>,
+    /// The score `reliable` compares with 0.7: the fit's score with the residuals' scale
+    /// widened to three times `noise_mm` where that exceeds 3 mm and, when at least half the
+    /// outline is in the frame, the coverage counted over that part (absent when not scored).
+    pub reliability_score: Option<f64>,
 }
 
 impl Prediction {
@@ -84,6 +94,9 @@ impl Prediction {
             top_mm: e.top_mm,
             top_source: e.top_source,
             support_mm: e.support_mm,
+            noise_mm: e.noise_mm,
+            in_view: e.in_view,
+            reliability_score: e.fit.map(|f| reliability_score(&f, e.noise_mm, e.in_view)),
         }
     }
 }

@@ -65,6 +65,18 @@ class Prediction:
     def top_source(self) -> Literal["given", "scan", "segments", "unknown"]:
         """Where top_mm came from."""
     @property
+    def support_mm(self) -> Optional[float]:
+        """Height of the posed bottom above the support beside the bin, mm (None: none seen)."""
+    @property
+    def noise_mm(self) -> Optional[float]:
+        """The scan's depth noise on the posed rim, mm (None without a top size)."""
+    @property
+    def in_view(self) -> Optional[float]:
+        """The fraction of the posed outline inside the scan's frame (None: not known)."""
+    @property
+    def reliability_score(self) -> Optional[float]:
+        """The score `reliable` compares with 0.7: fit_score at the scan's noise, over the outline in view."""
+    @property
     def note(self) -> Optional[str]:
         """A warning about the estimate."""
     def to_dict(self) -> Dict[str, Any]:

@@ -5,10 +5,14 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use bin_cloud::BinCatalog;
 use binpose::model::default_model_dir;
-use binpose::pipeline::{solve_with_fallback, BinSize, Estimator, SolverKind, TopSource};
+use binpose::pipeline::{
+    reliability_coverage, solve_with_fallback, BinSize, Estimator, SolverKind, TopSource,
+    RELIABLE_NOISE_SIGMAS,
+};
 use binpose::progress::{self, say};
 use binpose::render::{bin_box_edges_mm, draw_scan, write_scene_ply, Overlay};
 use binpose::report::Prediction;
+use binpose_geom::refine::{FitQuality, RefineConfig};
 use binpose_viz::Rgb;
 
 use bin_cloud::output::Outputs;
@@ -329,9 +333,10 @@ fn print_prediction(p: &Prediction, top_given: bool) -> Result<()> {
     out!("{}", top_line(p.top_mm, p.top_source, top_given))?;
     match &p.fit {
         Some(f) => out!(
-            "fit score {:.3}, coverage {:.2}: {}",
+            "fit score {:.3}, coverage {:.2}{}: {}",
             f.score,
             f.coverage,
+            flag_terms(f, p),
             if p.reliable {
                 "reliable"
             } else {
@@ -385,6 +390,32 @@ fn top_line(top_mm: Option<[f64; 2]>, src: TopSource, top_given: bool) -> String
         TopSource::Unknown => "unknown".to_string(),
     };
     format!("top {l:.1} x {w:.1} mm, {how}")
+}
+
+/// What the reliability flag counted other than the fit score itself: the residuals' scale
+/// widened to the scan's noise on the rim, the coverage over the outline's part in the frame
+/// (empty when neither applied).
+fn flag_terms(f: &FitQuality, p: &Prediction) -> String {
+    let mut terms = Vec::new();
+    if let Some(n) = p.noise_mm {
+        let scale = RELIABLE_NOISE_SIGMAS * n;
+        if scale > RefineConfig::default().score_sigma_mm {
+            terms.push(format!(
+                "residual scale {scale:.1} mm, {RELIABLE_NOISE_SIGMAS} x the scan's noise on the rim"
+            ));
+        }
+    }
+    let coverage = reliability_coverage(f, p.in_view);
+    if let (Some(v), true) = (p.in_view, coverage != f.coverage) {
+        terms.push(format!(
+            "coverage {coverage:.2} over the {:.0}% of the outline in the frame",
+            100.0 * v
+        ));
+    }
+    match (terms.is_empty(), p.reliability_score) {
+        (false, Some(r)) => format!(" (for the flag: {}; score {r:.3})", terms.join(", ")),
+        _ => String::new(),
+    }
 }
 
 #[cfg(test)]
