@@ -397,8 +397,9 @@ impl Prediction {
     }
 
     /// The score `reliable` compares with 0.7 (the fit score with its scale widened to three
-    /// times `noise_mm` where that exceeds 3 mm and, with at least half the outline in the frame,
-    /// its coverage counted over that part), or None when the top size is unknown.
+    /// times `noise_mm`, at most 12 mm, where that exceeds 3 mm and, with at least half the
+    /// outline in the frame and that part covered at least 0.8, its coverage counted over
+    /// that part), or None when the top size is unknown.
     #[getter]
     fn reliability_score(&self) -> Option<f64> {
         self.report.reliability_score

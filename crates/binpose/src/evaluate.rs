@@ -35,7 +35,7 @@ pub enum SolverOutcome {
 /// How a pose fits its scan, as `predict` reports it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct Quality {
-    /// Whether the pose passed the reliability thresholds (`pipeline::is_reliable`).
+    /// Whether the pose passed the reliability thresholds (`Estimate::reliable`).
     pub reliable: bool,
     /// The rim's fit score, when scored.
     pub fit_score: Option<f64>,
@@ -833,7 +833,7 @@ pub fn evaluate_method(
     out
 }
 
-/// Per-scan CSV of any runs: `scene,scan_id,method,e_te_cm,e_re_deg,e_re_nosym_deg,residual_mm,ms,failure`.
+/// Per-scan CSV of any runs: `scene,scan_id,method,` then [`CSV_TAIL`].
 pub fn method_csv(runs: &[MethodRun]) -> String {
     let mut out = format!("scene,scan_id,method,{CSV_TAIL}\n");
     for run in runs {

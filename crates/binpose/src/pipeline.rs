@@ -164,8 +164,11 @@ pub struct Estimate {
     /// How well the posed bin's rim fits the scan (`None` without a top size).
     pub fit: Option<FitQuality>,
     /// Whether the fit passes the reliability thresholds ([`RELIABLE_MIN_SCORE`],
-    /// [`RELIABLE_MIN_COVERAGE`], tuned on the validation split): a pose flagged unreliable
-    /// may be far off and should not be sent to a robot unchecked.
+    /// [`RELIABLE_MIN_COVERAGE`], the score and coverage as [`reliability_score`] and
+    /// [`reliability_coverage`] count them at the scan's noise and frame; tuned on the
+    /// validation split and its twins), the top's axes measured when no top was given, and
+    /// the pose not sunk into its support: a pose flagged unreliable may be far off and should
+    /// not be sent to a robot unchecked.
     pub reliable: bool,
     /// A warning about the estimate (e.g. refinement could not improve its start, or the
     /// solver asked for failed and another one gave the pose).
@@ -212,6 +215,13 @@ pub fn sinks(support_mm: Option<f64>) -> bool {
 /// validation split and the stress sets' validation twins.
 pub const RELIABLE_NOISE_SIGMAS: f64 = 3.0;
 
+/// The widest residual scale the reliability flag's score takes (mm; four times the fit
+/// score's own): a "noise" above 4 mm on the posed rim's band more likely measures a rough
+/// surface under a wrong pose (clutter, a ribbed lid) than a sensor's scatter, and at a wider
+/// scale the in-plane misfit at the outline would go unpunished too. The darkest validation
+/// twin's rims measured at most 3.6 mm.
+pub const RELIABLE_MAX_NOISE_SCALE_MM: f64 = 12.0;
+
 /// The reliability flag counts the coverage of the outline's part inside the scan's frame
 /// ([`Estimate::in_view`]: `coverage / in_view`, at most 1) when at least this fraction of the
 /// outline is in the frame, and the coverage of the whole outline otherwise: on a close view
@@ -252,18 +262,26 @@ pub fn reliability_coverage(fit: &FitQuality, in_view: Option<f64>) -> f64 {
     }
 }
 
+/// The residual scale (mm) the reliability flag's score widens to on a scan with noise
+/// `noise_mm` on the rim: [`RELIABLE_NOISE_SIGMAS`] times it, at most
+/// [`RELIABLE_MAX_NOISE_SCALE_MM`] (a scale under the fit score's own changes nothing).
+pub fn reliability_scale_mm(noise_mm: f64) -> f64 {
+    (RELIABLE_NOISE_SIGMAS * noise_mm).min(RELIABLE_MAX_NOISE_SCALE_MM)
+}
+
 /// The score the reliability flag compares with [`RELIABLE_MIN_SCORE`]: the fit score with
-/// its scale widened to [`RELIABLE_NOISE_SIGMAS`] times `noise_mm` where that is wider, and
-/// its coverage factor the [`reliability_coverage`].
+/// its scale widened to [`reliability_scale_mm`] where that is wider, and its coverage factor
+/// the [`reliability_coverage`]; the fit score itself, to the bit, where neither applies.
 pub fn reliability_score(fit: &FitQuality, noise_mm: Option<f64>, in_view: Option<f64>) -> f64 {
     let score = match noise_mm {
         Some(n) if n.is_finite() => {
-            score_at_sigma(fit, &RefineConfig::default(), RELIABLE_NOISE_SIGMAS * n)
+            score_at_sigma(fit, &RefineConfig::default(), reliability_scale_mm(n))
         }
         _ => fit.score,
     };
-    if fit.coverage > 0.0 {
-        (score * reliability_coverage(fit, in_view) / fit.coverage).min(1.0)
+    let coverage = reliability_coverage(fit, in_view);
+    if fit.coverage > 0.0 && coverage != fit.coverage {
+        (score * coverage / fit.coverage).min(1.0)
     } else {
         score
     }
@@ -1936,8 +1954,13 @@ mod tests {
         assert_eq!(reliability_coverage(&fit, Some(0.45)), 0.64);
         assert_eq!(reliability_coverage(&fit, Some(0.82)), 0.64);
         assert!(reliability_coverage(&fit, Some(0.79)) > 0.8);
-        // A noise under a third of the fit score's scale changes nothing.
+        // A noise under a third of the fit score's scale changes nothing; nor does one over
+        // 4 mm beyond the widest scale.
         assert_eq!(reliability_score(&fit, Some(0.9), None), fit.score);
+        assert_eq!(
+            reliability_score(&fit, Some(10.0), None),
+            reliability_score(&fit, Some(4.0), None)
+        );
     }
 
     /// A top-down grid (4 mm pitch) over a floor 1.5 m from the camera: an open bin 400 x 300

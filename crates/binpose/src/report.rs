@@ -61,8 +61,9 @@ pub struct Prediction {
     /// unknown or the scan's grid is not one camera's image).
     pub in_view: Option<f64>,
     /// The score `reliable` compares with 0.7: the fit's score with the residuals' scale
-    /// widened to three times `noise_mm` where that exceeds 3 mm and, when at least half the
-    /// outline is in the frame, the coverage counted over that part (absent when not scored).
+    /// widened to three times `noise_mm` (at most 12 mm) where that exceeds 3 mm and, when at
+    /// least half the outline is in the frame and that part is covered at least 0.8, the
+    /// coverage counted over that part (absent when not scored).
     pub reliability_score: Option<f64>,
 }
 

@@ -69,7 +69,7 @@ class Prediction:
         """Height of the posed bottom above the support beside the bin, mm (None: none seen)."""
     @property
     def noise_mm(self) -> Optional[float]:
-        """The scan's depth noise on the posed rim, mm (None without a top size)."""
+        """The scan's depth noise on the posed rim, mm (None without a top size or with too few rim points on the grid)."""
     @property
     def in_view(self) -> Optional[float]:
         """The fraction of the posed outline inside the scan's frame (None: not known)."""

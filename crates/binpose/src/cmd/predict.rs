@@ -6,8 +6,8 @@ use anyhow::{bail, Context, Result};
 use bin_cloud::BinCatalog;
 use binpose::model::default_model_dir;
 use binpose::pipeline::{
-    reliability_coverage, solve_with_fallback, BinSize, Estimator, SolverKind, TopSource,
-    RELIABLE_NOISE_SIGMAS,
+    reliability_coverage, reliability_scale_mm, solve_with_fallback, BinSize, Estimator,
+    SolverKind, TopSource,
 };
 use binpose::progress::{self, say};
 use binpose::render::{bin_box_edges_mm, draw_scan, write_scene_ply, Overlay};
@@ -398,10 +398,10 @@ fn top_line(top_mm: Option<[f64; 2]>, src: TopSource, top_given: bool) -> String
 fn flag_terms(f: &FitQuality, p: &Prediction) -> String {
     let mut terms = Vec::new();
     if let Some(n) = p.noise_mm {
-        let scale = RELIABLE_NOISE_SIGMAS * n;
+        let scale = reliability_scale_mm(n);
         if scale > RefineConfig::default().score_sigma_mm {
             terms.push(format!(
-                "residual scale {scale:.1} mm, {RELIABLE_NOISE_SIGMAS} x the scan's noise on the rim"
+                "residual scale {scale:.1} mm from the scan's noise on the rim, {n:.1} mm"
             ));
         }
     }
