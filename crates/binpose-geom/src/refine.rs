@@ -1380,9 +1380,9 @@ pub fn score_pose(
 /// The scan's depth noise on the rim (mm, one standard deviation along the bin's axis), from
 /// the structured grid: over pixels whose points lie on the posed rim's ring (from 3 mm
 /// outside the outline to [`RefineConfig::ring_inner_mm`] inside it, within twice the plane
-/// tolerance of its height), the second difference of the height along the grid, each point against the mean
-/// of its two neighbours across it in one of four directions (row, column, both diagonals),
-/// both neighbours on the ring's band too. On a flat face a second difference holds noise
+/// tolerance of its height), the second difference of the height along the grid, each point
+/// against the mean of its two neighbours across it in one of four directions (row, column,
+/// both diagonals), both neighbours on the ring's band too. On a flat face a second difference holds noise
 /// alone (its variance 1.5 times the points'), whatever the pose's error, so the estimate does
 /// not depend on the pose being right; the median of the absolute differences leaves out the
 /// triplets that cross an edge. Noise correlated between neighbouring pixels (a sensor's

@@ -13,7 +13,7 @@ use nalgebra::{Matrix3, Vector3};
 use pose_metrics::{pose_errors, PoseErrors};
 use serde::Serialize;
 
-use crate::pipeline::{reliability_score, solve, BinSize, Detections, Estimator, SolverKind};
+use crate::pipeline::{solve, BinSize, Detections, Estimator, SolverKind};
 use crate::render::{draw_scan, Overlay};
 
 /// The outcome of one solver on one scan.
@@ -51,7 +51,7 @@ pub struct Quality {
     /// The fraction of the posed outline in the scan's frame (`Estimate::in_view`), when
     /// known.
     pub in_view: Option<f64>,
-    /// The score the reliability flag compared (`pipeline::reliability_score`), when scored.
+    /// The score the reliability flag compared (`Estimate::reliability_score`), when scored.
     pub reliability_score: Option<f64>,
 }
 
@@ -202,9 +202,7 @@ pub fn evaluate_with(
                                 support_mm: e.support_mm,
                                 noise_mm: e.noise_mm,
                                 in_view: e.in_view,
-                                reliability_score: e
-                                    .fit
-                                    .map(|f| reliability_score(&f, e.noise_mm, e.in_view)),
+                                reliability_score: e.reliability_score(),
                             },
                         },
                         Err(err) => SolverOutcome::Failed(format!("errors: {err}")),

@@ -189,6 +189,15 @@ pub struct Estimate {
     pub in_view: Option<f64>,
 }
 
+impl Estimate {
+    /// The score the reliability flag compared ([`reliability_score`] of the fit at the scan's
+    /// noise and frame); `None` when the pose was not scored.
+    pub fn reliability_score(&self) -> Option<f64> {
+        self.fit
+            .map(|f| reliability_score(&f, self.noise_mm, self.in_view))
+    }
+}
+
 /// A pose is reliable when the rim's fit score ([`FitQuality::score`]) is at least this...
 pub const RELIABLE_MIN_SCORE: f64 = 0.7;
 /// ... and the fraction of the outline covered by rim points at least this.

@@ -6,7 +6,7 @@ use std::path::Path;
 use binpose_geom::refine::FitQuality;
 use serde::Serialize;
 
-use crate::pipeline::{reliability_score, BinSize, Detections, Estimate, TopSource};
+use crate::pipeline::{BinSize, Detections, Estimate, TopSource};
 
 /// One detected segment.
 #[derive(Clone, Debug, Serialize)]
@@ -97,7 +97,7 @@ impl Prediction {
             support_mm: e.support_mm,
             noise_mm: e.noise_mm,
             in_view: e.in_view,
-            reliability_score: e.fit.map(|f| reliability_score(&f, e.noise_mm, e.in_view)),
+            reliability_score: e.reliability_score(),
         }
     }
 }
