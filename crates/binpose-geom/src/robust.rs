@@ -653,13 +653,14 @@ pub fn robust_pose_from_segments(
         if fit.inliers.len() >= CONSENSUS_MIN_INLIERS && !near_miss(&all, fit, bin_height_mm) {
             let mut fit = fit.clone();
             if top.is_some() {
-                fit.pose = centred_between_sides(
+                let (pose, top_mm) = centred_between_sides(
                     &cands,
                     &fit.pose,
                     fit.top_size_mm,
                     bin_height_mm,
                     &rect_cfg,
                 );
+                (fit.pose, fit.top_size_mm) = canonical_layout(&pose, top_mm, bin_height_mm);
             }
             return Ok(fit);
         }
@@ -716,40 +717,53 @@ pub fn robust_pose_from_segments(
         });
     };
     if top.is_some() {
-        fit.pose = centred_between_sides(&cands, &fit.pose, fit.top_mm, bin_height_mm, &rect_cfg);
+        (fit.pose, fit.top_mm) =
+            centred_between_sides(&cands, &fit.pose, fit.top_mm, bin_height_mm, &rect_cfg);
     }
     Ok(finish_fit(&fit, &all, bin_height_mm))
 }
 
 /// The known-size fit's centre moved to the centre of a fit with the size free (from the same
 /// pose) of the four best segments, when they lie one on each side of it and its size is
-/// within [`CENTRED_SIZE_TOLERANCE`] of the given one: midway between opposite sides.
+/// within [`CENTRED_SIZE_TOLERANCE`] of the given one (laid either way): midway between
+/// opposite sides. With it the given `[length, width]` along the pose's x and y (`top_mm`)
+/// is laid the way that rectangle is, its longer side along the given length, when its
+/// proportions say so clearly ([`LAYOUT_EVIDENCE`]). Returns the pose and the top along its x
+/// and y (swapped when the layout turned). The four best must lie within
+/// [`FOURTH_SIDE_GATE_MM`] of their sides: a distractor among them (a bottom edge) widened the
+/// free fit's scale to 14 cm, and its outline turned a right pose.
 ///
 /// With the size given, segments on two opposite sides that lie closer together (or farther
 /// apart) than the size cannot both fit, and the robust loss snaps the rectangle onto one of
 /// them, the whole difference off; the network's sides are commonly off that way on both
 /// sides alike, so midway is the better guess (the paper's closed form averages the corners
-/// for the same reason).
+/// for the same reason). For the same reason the loss can prefer the layout turned 90
+/// degrees on a bin whose sides differ by less than the segments' error (four segments each
+/// about 8% short on a 472 x 422 mm top: the turned layout snaps one pair onto its sides and
+/// leaves the other as outliers, cheaper than both pairs a few centimetres off); the outline
+/// the four segments draw still has its longer side along the length, which is how the
+/// paper's closed form lays it.
 fn centred_between_sides(
     cands: &[Weighted],
     pose: &Pose,
     top_mm: [f64; 2],
     bin_height_mm: f64,
     cfg: &RectFitConfig,
-) -> Pose {
+) -> (Pose, [f64; 2]) {
+    let unchanged = (*pose, top_mm);
     // The four best candidates only, one on each side: with the size free a fit stretches to
     // take in a distractor beside a side, which the given size keeps out.
     let best = &cands[..cands.len().min(crate::PAPER_SEGMENTS)];
     if best.len() < crate::PAPER_SEGMENTS {
-        return *pose;
+        return unchanged;
     }
     let Some(free) = fit_rectangle(best, pose, None, top_mm, bin_height_mm, cfg) else {
-        return *pose;
+        return unchanged;
     };
     let mut on = [0usize; 4];
     for (i, c) in best.iter().enumerate() {
         if free.inlier_mask & (1 << i) == 0 {
-            return *pose;
+            return unchanged;
         }
         match crate::rectfit::side_of(
             &c.seg,
@@ -757,24 +771,46 @@ fn centred_between_sides(
             free.top_mm,
             bin_height_mm,
             cfg.angle_tolerance_deg,
-            3.0 * free.scale_mm,
+            (3.0 * free.scale_mm).min(FOURTH_SIDE_GATE_MM),
         ) {
             Some(side) => on[side] += 1,
-            None => return *pose,
+            None => return unchanged,
         }
     }
+    if on != [1; 4] {
+        return unchanged;
+    }
+    // The given size laid along the free rectangle's axes as it is or turned: turned when
+    // the outline's proportions are nearer the given ones turned than a square (its log
+    // aspect ratio beyond half the given one's, the other way). A nearly square outline
+    // tells neither layout (the network's four segments drew 450 x 460 mm on a 588 x 463 mm
+    // top) and leaves the robust fit's own.
+    let aspect = (free.top_mm[0] / free.top_mm[1]).ln();
+    let given = (top_mm[0] / top_mm[1]).ln();
+    let laid = if aspect * given.signum() < -LAYOUT_EVIDENCE * given.abs() {
+        [top_mm[1], top_mm[0]]
+    } else {
+        top_mm
+    };
     let fits_size = (0..2).all(|a| {
         (1.0 - CENTRED_SIZE_TOLERANCE..=1.0 + CENTRED_SIZE_TOLERANCE)
-            .contains(&(free.top_mm[a] / top_mm[a]))
+            .contains(&(free.top_mm[a] / laid[a]))
     });
-    if on != [1; 4] || !fits_size {
-        return *pose;
+    if !fits_size {
+        return unchanged;
     }
     let (x, y, _) = pose.axes();
     let delta = free.pose.translation_mm - pose.translation_mm;
     let shift = x * x.dot(&delta) + y * y.dot(&delta);
-    Pose::new(pose.rotation, pose.translation_mm + shift)
+    (Pose::new(pose.rotation, pose.translation_mm + shift), laid)
 }
+
+/// How far toward the given proportions turned (a fraction of the given log aspect ratio)
+/// the four best segments' outline must lie for [`centred_between_sides`] to turn the layout:
+/// a half, nearer the turned shape than a square. Chosen on the validation split and a
+/// 400-scan validation set of the default distribution (any value from 0.25 to 0.75 gave the
+/// same poses there; 0 turned the 588 x 463 mm bin whose outline came out square).
+const LAYOUT_EVIDENCE: f64 = 0.5;
 
 /// How far (relative) the four best segments' free-size rectangle may differ from the given
 /// size for [`centred_between_sides`] to take its centre.
@@ -784,7 +820,8 @@ const CENTRED_SIZE_TOLERANCE: f64 = 0.3;
 pub const CONSENSUS_MIN_INLIERS: usize = 3;
 
 /// A segment of the four best that is not on the consensus rectangle but runs along one of
-/// its sides within this distance (endpoints' RMS, mm) sends the fit to the hypotheses.
+/// its sides within this distance (endpoints' RMS, mm) sends the fit to the hypotheses; and
+/// the farthest one of the four best may lie from its side for [`centred_between_sides`].
 pub const FOURTH_SIDE_GATE_MM: f64 = 50.0;
 
 /// Whether one of the four best candidates missed the consensus fit's gates yet lies along a
@@ -832,9 +869,28 @@ fn extent_guess(segs: &[Segment3]) -> [f64; 2] {
 /// The fitted rectangle as the solver's result: x along the length, z toward the camera, of
 /// the two symmetric twins the one whose x axis has a non-negative camera-x component.
 fn finish_fit(fit: &RectFit, all: &[Cand], bin_height_mm: f64) -> RobustFit {
-    let (mut x, mut y, mut z) = fit.pose.axes();
-    let mut top = fit.top_mm;
-    let centre = fit.pose.translation_mm + z * (bin_height_mm / 2.0);
+    let (pose, top_size_mm) = canonical_layout(&fit.pose, fit.top_mm, bin_height_mm);
+    let inliers: Vec<usize> = all
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i < 64 && fit.inlier_mask & (1 << i) != 0)
+        .map(|(_, c)| c.index)
+        .collect();
+    RobustFit {
+        pose,
+        residual_mm: fit.residual_mm,
+        inliers,
+        top_size_mm,
+    }
+}
+
+/// A rectangle of `top` (`[size along x, size along y]`) at `pose` in the solver's convention:
+/// x along the length, z toward the camera, of the two symmetric twins the one whose x axis
+/// has a non-negative camera-x component; the same top rim, the top as `[length, width]`.
+fn canonical_layout(pose: &Pose, top: [f64; 2], bin_height_mm: f64) -> (Pose, [f64; 2]) {
+    let (mut x, mut y, mut z) = pose.axes();
+    let mut top = top;
+    let centre = pose.translation_mm + z * (bin_height_mm / 2.0);
     if top[1] > top[0] {
         // Width longer than length: the length runs along y.
         std::mem::swap(&mut x, &mut y);
@@ -850,18 +906,10 @@ fn finish_fit(fit: &RectFit, all: &[Cand], bin_height_mm: f64) -> RobustFit {
     let x = (x - z * z.dot(&x)).normalize();
     let y = z.cross(&x);
     let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-    let inliers: Vec<usize> = all
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| *i < 64 && fit.inlier_mask & (1 << i) != 0)
-        .map(|(_, c)| c.index)
-        .collect();
-    RobustFit {
-        pose: Pose::new(rotation, centre - z * (bin_height_mm / 2.0)),
-        residual_mm: fit.residual_mm,
-        inliers,
-        top_size_mm: [top[0].abs(), top[1].abs()],
-    }
+    (
+        Pose::new(rotation, centre - z * (bin_height_mm / 2.0)),
+        [top[0].abs(), top[1].abs()],
+    )
 }
 
 /// The highest-scoring non-degenerate segments as candidates (at least two).

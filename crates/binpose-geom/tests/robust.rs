@@ -215,18 +215,27 @@ fn paper_and_robust(
     for _ in 0..trials {
         let t = make_trial(&mut rng, Scenario::Clean, 0.0);
         let (segs, scores) = corrupt(&t, &mut rng);
-        paper.push(
-            pose_from_segments(&segs, &scores, t.dims.height_mm)
-                .ok()
-                .map(|p| pose_error(&p, &t.pose)),
-        );
-        robust.push(
-            robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg)
-                .ok()
-                .map(|f| pose_error(&f.pose, &t.pose)),
-        );
+        let (pe, re) = errors_of(&t, &segs, &scores, &cfg);
+        paper.push(pe);
+        robust.push(re);
     }
     (tally(&paper), tally(&robust))
+}
+
+/// Errors (mm, deg) of a solver on one trial; `None` for a failure.
+type Errors = Option<(f64, f64)>;
+
+/// The paper's and the robust solver's errors on `segs` against trial `t`'s pose, the robust
+/// one given `t`'s size.
+fn errors_of(t: &Trial, segs: &[Segment3], scores: &[f64], cfg: &RobustConfig) -> (Errors, Errors) {
+    (
+        pose_from_segments(segs, scores, t.dims.height_mm)
+            .ok()
+            .map(|p| pose_error(&p, &t.pose)),
+        robust_pose_with_dimensions(segs, scores, &t.dims, cfg)
+            .ok()
+            .map(|f| pose_error(&f.pose, &t.pose)),
+    )
 }
 
 /// The four top edges of trial `t` with its sides at `[+x, -x, +y, -y]` (bin frame, mm) at
@@ -319,6 +328,51 @@ fn sides_seen_inset_alike_centre_between_them() {
     );
 }
 
+/// The network's outline commonly comes out a few percent small on every side alike. On a
+/// top whose sides differ by 7-12% a given size fitted to such an outline can lie turned by 90
+/// degrees (one pair of sides snapped onto its segments, the other pair left as outliers costs
+/// less than both pairs a few centimetres off; seen on validation scans of a 472 x 422 mm bin,
+/// each side about 8% short). The layout follows the outline's proportions, as the paper's
+/// closed form does: no trial turned, the rotation error no worse than the paper's.
+#[test]
+fn an_outline_short_alike_keeps_its_layout() {
+    let cfg = RobustConfig::default();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(41);
+    let (mut paper, mut robust) = (Vec::new(), Vec::new());
+    for _ in 0..150 {
+        let t0 = make_trial(&mut rng, Scenario::Clean, 0.0);
+        let l = t0.dims.length_mm;
+        let t = Trial {
+            dims: dims(l, l * rng.random_range(0.88..0.93), t0.dims.height_mm),
+            ..t0
+        };
+        let shrink = rng.random_range(0.88..0.94);
+        let (hl, hw) = (
+            shrink * t.dims.length_mm / 2.0,
+            shrink * t.dims.width_mm / 2.0,
+        );
+        let segs = sides_at(
+            &t,
+            [hl, -hl, hw, -hw],
+            t.dims.height_mm / 2.0,
+            3.0,
+            &mut rng,
+        );
+        let scores = [0.9, 0.85, 0.8, 0.75];
+        let (pe, re) = errors_of(&t, &segs, &scores, &cfg);
+        paper.push(pe);
+        robust.push(re);
+    }
+    let turned = robust.iter().flatten().filter(|e| e.1 > 45.0).count();
+    let (p, r) = (tally(&paper), tally(&robust));
+    assert_eq!(r.failures, 0);
+    assert_eq!(turned, 0, "robust {r:?} vs paper {p:?}");
+    assert!(
+        r.mean_re_deg <= p.mean_re_deg && r.mean_te_mm <= p.mean_te_mm + 1.0,
+        "robust {r:?} vs paper {p:?}"
+    );
+}
+
 /// One of four edges replaced by a random segment: the robust error at most a third of the
 /// paper's (means over 150 trials).
 #[test]
@@ -339,16 +393,9 @@ fn one_outlier_of_four_costs_a_third_of_the_paper_error() {
         };
         segs[k % 4] = Segment3::new(end(), end());
         let scores = [0.9, 0.85, 0.8, 0.75];
-        paper.push(
-            pose_from_segments(&segs, &scores, t.dims.height_mm)
-                .ok()
-                .map(|p| pose_error(&p, &t.pose)),
-        );
-        robust.push(
-            robust_pose_with_dimensions(&segs, &scores, &t.dims, &cfg)
-                .ok()
-                .map(|f| pose_error(&f.pose, &t.pose)),
-        );
+        let (pe, re) = errors_of(&t, &segs, &scores, &cfg);
+        paper.push(pe);
+        robust.push(re);
     }
     let (p, r) = (tally(&paper), tally(&robust));
     assert_eq!(r.failures, 0);
