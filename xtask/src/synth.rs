@@ -486,6 +486,35 @@ mod tests {
         assert_close(&e, &err, 0.1, None);
     }
 
+    /// Seed of a larger validation set, 400 scans of the default distribution (`cargo xtask
+    /// synth --out data/val400 --scenes 0 --val-scenes 20 --seed 20261225`; evaluated with
+    /// `--split val`), apart from the master seed's scenes and from the test seed: for choices
+    /// the 100 validation scans cannot tell apart (docs/robust-solver.md).
+    const VAL400_SEED: u64 = 20_261_225;
+
+    /// View 0 of scene 13 of the 400-scan validation set ([`VAL400_SEED`]): a 661 x
+    /// 210 mm bin among large boxes, the network lost (its four segments draw about 430 x 400
+    /// mm; the paper's pose is 66 degrees off). With the height alone the top measured from
+    /// them settled on a box's top beside the bin (441 x 350 mm, 36 cm off, score 0.66): not
+    /// reliable, yet above the weak fits' floor, so the scan's own rim was not tried. It is
+    /// now, and gives the bin.
+    #[test]
+    fn an_unreliable_height_only_fit_tries_the_scans_rim() {
+        use crate::defaults;
+        let config = SynthConfig::for_size(defaults::SIZE.0, defaults::SIZE.1);
+        let seeds = (VAL400_SEED, defaults::TEST_SEED);
+        let sample = val_scene_view(config, 20, seeds, 13, 0);
+        let segments_mm = vec![
+            [175.067, -149.938, 1356.298, -250.052, -158.421, 1324.160],
+            [-262.820, -161.066, 1331.771, -198.107, 230.439, 1512.787],
+            [233.473, 243.574, 1553.551, -198.679, 232.587, 1521.710],
+            [182.482, -145.497, 1369.167, 246.349, 252.356, 1547.884],
+        ];
+        let (e, err) = solve_height_only(&sample, segments_mm);
+        assert_close(&e, &err, 0.3, Some(([660.6, 209.8], 5.0)));
+        assert!(e.reliable, "{:?}", e.fit);
+    }
+
     /// View 16 of scene 7 of the dark set's 15-scene validation twin: a dark 440 x 205 mm bin
     /// with few returns, and the shipped network's four segments on that view (they fit the
     /// scan weakly). Among the scan's rim candidates at the bin's height was a 123 x 69 mm

@@ -1147,16 +1147,27 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         refine_from(&guessed, size, cloud, &cfg)
     };
     // The network's starts fit weakly or not at all (on dark scans with many dropouts it can
-    // be lost): the scan's own rim candidates at the bin's height above its support (the
-    // classical fit's steps) start a second refinement, and the better fit wins.
+    // be lost), or with the height only not reliably: the scan's own rim candidates at the
+    // bin's height above its support (the classical fit's steps) start a second refinement,
+    // and the better fit wins.
     let segments_gave = match &from_segments {
+        Ok(r) if !cfg.is_weak(&r.0.fit) => "fit the scan unreliably",
         Ok(_) => "fit the scan weakly",
         Err(_) if guessed.is_empty() => "gave no starting pose",
         Err(_) => "gave no fit to the scan",
     };
-    let weak = from_segments
-        .as_ref()
-        .map_or(true, |r| cfg.is_weak(&r.0.fit));
+    // With the height only the measured top can settle, from a lost network's segments, on
+    // a box beside the bin, which scores above the weak fits' floor yet below a bin's rim (a
+    // validation view 36 cm off at 0.66; from the scan's rim 0.1 cm off at 0.78). (A fit
+    // reliable on its own is reliable at the scan's noise and in its frame too: the scan's
+    // view of the rim is measured only for the others.)
+    let weak = from_segments.as_ref().map_or(true, |r| {
+        cfg.is_weak(&r.0.fit)
+            || (size.top_mm.is_none() && !is_reliable(Some(&r.0.fit)) && {
+                let (noise_mm, in_view) = rim_view(cloud, &r.0.pose, r.1, size.height_mm);
+                !is_reliable_at(Some(&r.0.fit), noise_mm, in_view)
+            })
+    });
     let given = size.top_mm.is_some();
     let (r, top, top_source, from_scan) = match (weak, from_segments) {
         (false, Ok((r, t, s))) => (r, t, s, false),
