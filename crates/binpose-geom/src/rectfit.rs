@@ -365,8 +365,30 @@ pub fn fit_rectangle(
         cfg.min_scale_mm.max(scale),
         cfg.corner_weight,
     );
+    let (mask, residual_mm) = inliers_of(cands, &sides, &base, half, top_z, scale);
+    Some(RectFit {
+        pose: base,
+        top_mm: [2.0 * half[0], 2.0 * half[1]],
+        cost,
+        scale_mm: scale,
+        residual_mm,
+        inlier_mask: mask,
+    })
+}
+
+/// The inliers (a mask over the first 64 candidates: both endpoints within 3 scales of the
+/// side they are assigned to) and their endpoints' RMS distance to their side lines (mm; NaN
+/// with none) of a fit's final assignment.
+fn inliers_of(
+    cands: &[Weighted],
+    sides: &[Option<usize>],
+    pose: &Pose,
+    half: [f64; 2],
+    top_z: f64,
+    scale: f64,
+) -> (u64, f64) {
     let zero = vec![0.0; 6];
-    let r = residuals(cands, &sides, &base, &zero, half, top_z);
+    let r = residuals(cands, sides, pose, &zero, half, top_z);
     let mut mask = 0u64;
     let (mut sum, mut n) = (0.0, 0usize);
     let mut k = 0;
@@ -384,19 +406,30 @@ pub fn fit_rectangle(
             n += 2;
         }
     }
-    let residual_mm = if n > 0 {
+    let residual = if n > 0 {
         (sum / n as f64).sqrt()
     } else {
         f64::NAN
     };
-    Some(RectFit {
-        pose: base,
-        top_mm: [2.0 * half[0], 2.0 * half[1]],
-        cost,
-        scale_mm: scale,
-        residual_mm,
-        inlier_mask: mask,
-    })
+    (mask, residual)
+}
+
+/// [`RectFit::inlier_mask`] and [`RectFit::residual_mm`] of a top of `top_mm` (along the
+/// pose's x and y) at `pose`, the candidates assigned as [`fit_rectangle`] assigns them at
+/// the end of a fit of scale `scale_mm`: for a fit's pose moved or its top re-laid after it.
+pub fn inliers_at(
+    cands: &[Weighted],
+    pose: &Pose,
+    top_mm: [f64; 2],
+    height_mm: f64,
+    cfg: &RectFitConfig,
+    scale_mm: f64,
+) -> (u64, f64) {
+    let half = [top_mm[0] / 2.0, top_mm[1] / 2.0];
+    let cos_tol = cfg.angle_tolerance_deg.to_radians().cos();
+    let top_z = height_mm / 2.0;
+    let sides = assign(cands, pose, half, top_z, cos_tol, GATE_SCALES * scale_mm);
+    inliers_of(cands, &sides, pose, half, top_z, scale_mm)
 }
 
 /// The weighted robust cost of a posed top at scale `scale_mm` (segments assigned to their

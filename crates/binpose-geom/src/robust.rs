@@ -26,7 +26,7 @@ use nalgebra::{Matrix3, Point3, Rotation3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::paper::validate_inputs;
-use crate::rectfit::{fit_rectangle, robust_cost, RectFit, RectFitConfig, Weighted};
+use crate::rectfit::{fit_rectangle, inliers_at, robust_cost, RectFit, RectFitConfig, Weighted};
 use crate::{GeomError, Pose, Segment3, MIN_SEGMENT_LENGTH_MM};
 
 /// Outer dimensions of a bin (mm): the top rectangle is length x width, the origin is the
@@ -660,7 +660,19 @@ pub fn robust_pose_from_segments(
                     bin_height_mm,
                     &rect_cfg,
                 );
-                (fit.pose, fit.top_size_mm) = canonical_layout(&pose, top_mm, bin_height_mm);
+                let laid = canonical_layout(&pose, top_mm, bin_height_mm);
+                if laid != (fit.pose, fit.top_size_mm) {
+                    // Moved or turned: its inliers and residual at the new pose, within the
+                    // consensus gates.
+                    let scale = config.plane_tolerance_mm / 3.0;
+                    let (mask, residual) =
+                        inliers_at(&cands, &laid.0, laid.1, bin_height_mm, &rect_cfg, scale);
+                    if mask != 0 {
+                        fit.inliers = mask_indices(&all, mask);
+                        fit.residual_mm = residual;
+                    }
+                }
+                (fit.pose, fit.top_size_mm) = laid;
             }
             return Ok(fit);
         }
@@ -717,20 +729,34 @@ pub fn robust_pose_from_segments(
         });
     };
     if top.is_some() {
-        (fit.pose, fit.top_mm) =
-            centred_between_sides(&cands, &fit.pose, fit.top_mm, bin_height_mm, &rect_cfg);
+        let laid = centred_between_sides(&cands, &fit.pose, fit.top_mm, bin_height_mm, &rect_cfg);
+        if laid != (fit.pose, fit.top_mm) {
+            // Moved or turned: its inliers and residual at the new pose.
+            let (mask, residual) = inliers_at(
+                &cands,
+                &laid.0,
+                laid.1,
+                bin_height_mm,
+                &rect_cfg,
+                fit.scale_mm,
+            );
+            if mask != 0 {
+                (fit.inlier_mask, fit.residual_mm) = (mask, residual);
+            }
+        }
+        (fit.pose, fit.top_mm) = laid;
     }
     Ok(finish_fit(&fit, &all, bin_height_mm))
 }
 
 /// The known-size fit's centre moved to the centre of a fit with the size free (from the same
 /// pose) of the four best segments, when they lie one on each side of it and its size is
-/// within [`CENTRED_SIZE_TOLERANCE`] of the given one (laid either way): midway between
+/// within [`CENTRED_SIZE_TOLERANCE`] of the given one (laid as below): midway between
 /// opposite sides. With it the given `[length, width]` along the pose's x and y (`top_mm`)
 /// is laid the way that rectangle is, its longer side along the given length, when its
 /// proportions say so clearly ([`LAYOUT_EVIDENCE`]). Returns the pose and the top along its x
-/// and y (swapped when the layout turned). The four best must lie within
-/// [`FOURTH_SIDE_GATE_MM`] of their sides: a distractor among them (a bottom edge) widened the
+/// and y (swapped when the layout turned). The four best must lie within three of the free
+/// fit's scales of their sides (endpoints' RMS), and at most [`FOURTH_SIDE_GATE_MM`]: a distractor among them (a bottom edge) widened the
 /// free fit's scale to 14 cm, and its outline turned a right pose.
 ///
 /// With the size given, segments on two opposite sides that lie closer together (or farther
@@ -782,9 +808,10 @@ fn centred_between_sides(
     }
     // The given size laid along the free rectangle's axes as it is or turned: turned when
     // the outline's proportions are nearer the given ones turned than a square (its log
-    // aspect ratio beyond half the given one's, the other way). A nearly square outline
-    // tells neither layout (the network's four segments drew 450 x 460 mm on a 588 x 463 mm
-    // top) and leaves the robust fit's own.
+    // aspect ratio beyond half the given one's, the other way). An outline nearly square
+    // for the given proportions tells neither layout (the network's four segments drew 450 x
+    // 460 mm on a 588 x 463 mm top) and leaves the robust fit's own; on a top nearly square
+    // itself noise decides, as it decides the paper's layout.
     let aspect = (free.top_mm[0] / free.top_mm[1]).ln();
     let given = (top_mm[0] / top_mm[1]).ln();
     let laid = if aspect * given.signum() < -LAYOUT_EVIDENCE * given.abs() {
@@ -870,18 +897,21 @@ fn extent_guess(segs: &[Segment3]) -> [f64; 2] {
 /// the two symmetric twins the one whose x axis has a non-negative camera-x component.
 fn finish_fit(fit: &RectFit, all: &[Cand], bin_height_mm: f64) -> RobustFit {
     let (pose, top_size_mm) = canonical_layout(&fit.pose, fit.top_mm, bin_height_mm);
-    let inliers: Vec<usize> = all
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| *i < 64 && fit.inlier_mask & (1 << i) != 0)
-        .map(|(_, c)| c.index)
-        .collect();
     RobustFit {
         pose,
         residual_mm: fit.residual_mm,
-        inliers,
+        inliers: mask_indices(all, fit.inlier_mask),
         top_size_mm,
     }
+}
+
+/// The caller's indices of the candidates in `mask` (over the first 64).
+fn mask_indices(all: &[Cand], mask: u64) -> Vec<usize> {
+    all.iter()
+        .enumerate()
+        .filter(|(i, _)| *i < 64 && mask & (1 << i) != 0)
+        .map(|(_, c)| c.index)
+        .collect()
 }
 
 /// A rectangle of `top` (`[size along x, size along y]`) at `pose` in the solver's convention:
@@ -890,7 +920,7 @@ fn finish_fit(fit: &RectFit, all: &[Cand], bin_height_mm: f64) -> RobustFit {
 fn canonical_layout(pose: &Pose, top: [f64; 2], bin_height_mm: f64) -> (Pose, [f64; 2]) {
     let (mut x, mut y, mut z) = pose.axes();
     let mut top = top;
-    let centre = pose.translation_mm + z * (bin_height_mm / 2.0);
+    let top_centre = pose.translation_mm + z * (bin_height_mm / 2.0);
     if top[1] > top[0] {
         // Width longer than length: the length runs along y.
         std::mem::swap(&mut x, &mut y);
@@ -907,7 +937,7 @@ fn canonical_layout(pose: &Pose, top: [f64; 2], bin_height_mm: f64) -> (Pose, [f
     let y = z.cross(&x);
     let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
     (
-        Pose::new(rotation, centre - z * (bin_height_mm / 2.0)),
+        Pose::new(rotation, top_centre - z * (bin_height_mm / 2.0)),
         [top[0].abs(), top[1].abs()],
     )
 }

@@ -1147,9 +1147,10 @@ fn refine(dets: &Detections, size: &BinSize, cloud: &StructuredCloud) -> Result<
         refine_from(&guessed, size, cloud, &cfg)
     };
     // The network's starts fit weakly or not at all (on dark scans with many dropouts it can
-    // be lost), or with the height only not reliably: the scan's own rim candidates at the
-    // bin's height above its support (the classical fit's steps) start a second refinement,
-    // and the better fit wins.
+    // be lost), or with the height only with a score or coverage short of the flag's (at the
+    // scan's noise and in its frame): the scan's own rim candidates at the bin's height above
+    // its support (the classical fit's steps) start a second refinement, and the better fit
+    // wins.
     let segments_gave = match &from_segments {
         Ok(r) if !cfg.is_weak(&r.0.fit) => "fit the scan unreliably",
         Ok(_) => "fit the scan weakly",
