@@ -660,19 +660,24 @@ pub fn robust_pose_from_segments(
                     bin_height_mm,
                     &rect_cfg,
                 );
-                let laid = canonical_layout(&pose, top_mm, bin_height_mm);
-                if laid != (fit.pose, fit.top_size_mm) {
-                    // Moved or turned: its inliers and residual at the new pose, within the
-                    // consensus gates.
+                if (pose, top_mm) != (fit.pose, fit.top_size_mm) {
+                    // Moved or turned: in the solver's convention again, with its inliers and
+                    // residual at the new pose, within the consensus gates.
+                    (fit.pose, fit.top_size_mm) = canonical_layout(&pose, top_mm, bin_height_mm);
                     let scale = config.plane_tolerance_mm / 3.0;
-                    let (mask, residual) =
-                        inliers_at(&cands, &laid.0, laid.1, bin_height_mm, &rect_cfg, scale);
+                    let (mask, residual) = inliers_at(
+                        &cands,
+                        &fit.pose,
+                        fit.top_size_mm,
+                        bin_height_mm,
+                        &rect_cfg,
+                        scale,
+                    );
                     if mask != 0 {
                         fit.inliers = mask_indices(&all, mask);
                         fit.residual_mm = residual;
                     }
                 }
-                (fit.pose, fit.top_size_mm) = laid;
             }
             return Ok(fit);
         }
